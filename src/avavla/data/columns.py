@@ -1,0 +1,78 @@
+"""Arrow <-> numpy conversion of frame columns, shared by the writer and the loader.
+
+Storage follows what LeRobot (through HF `datasets`) writes: scalar features (shape [1]) as plain
+columns, vectors as fixed-size lists, strings as strings, images as a struct {bytes: PNG, path}.
+The reader also accepts variable-size lists, which other writers produce for vectors.
+"""
+
+from __future__ import annotations
+
+import io
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pyarrow as pa
+from PIL import Image
+
+ARROW_TYPES = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "int32": pa.int32(), "bool": pa.bool_()}
+IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+# Level 1 is ~3x faster to encode than the default 6 and ~10% larger on rendered 64x64 scenes.
+PNG_COMPRESS_LEVEL = 1
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
+    return buf.getvalue()
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    with Image.open(io.BytesIO(data)) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+def to_arrow(values, feature: dict) -> pa.Array:
+    """One feature's per-frame values (first axis = time) as an Arrow array of the stored type."""
+    dtype = feature["dtype"]
+    if dtype == "image":
+        return pa.array([{"bytes": encode_png(np.ascontiguousarray(v)), "path": None} for v in values], IMAGE_STRUCT)
+    if dtype == "string":
+        return pa.array([str(v) for v in values], pa.string())
+    arr = np.asarray(values, dtype=np.dtype(dtype if dtype != "bool" else np.bool_))
+    if list(feature["shape"]) == [1]:
+        return pa.array(arr.reshape(len(arr)), ARROW_TYPES[dtype])
+    width = int(np.prod(feature["shape"]))
+    flat = pa.array(arr.reshape(-1), ARROW_TYPES[dtype])
+    return pa.FixedSizeListArray.from_arrays(flat, width)
+
+
+def from_arrow(column: pa.ChunkedArray | pa.Array, feature: dict, key: str = "?") -> np.ndarray:
+    """The inverse of `to_arrow`: (T, *shape) numpy array; images (T, H, W, 3) uint8; strings object."""
+    col = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    dtype = feature["dtype"]
+    if dtype == "image":
+        return decode_images(col)
+    if dtype == "string":
+        return np.asarray(col.to_pylist(), dtype=object)
+    np_dtype = np.bool_ if dtype == "bool" else np.dtype(dtype)
+    shape = [int(s) for s in feature["shape"]]
+    if pa.types.is_list(col.type) or pa.types.is_large_list(col.type) or pa.types.is_fixed_size_list(col.type):
+        flat = col.flatten().to_numpy(zero_copy_only=False)
+        return flat.astype(np_dtype, copy=False).reshape([len(col)] + shape)
+    values = col.to_numpy(zero_copy_only=False).astype(np_dtype, copy=False)
+    if shape != [1] and int(np.prod(shape)) != 1:
+        raise ValueError(f"column {key!r}: found scalars, expected vectors of shape {shape}")
+    return values.reshape(len(col))
+
+
+def decode_images(col: pa.Array) -> np.ndarray:
+    """A column of PNG structs (or raw bytes) into one (T, H, W, 3) uint8 array.
+
+    PIL releases the GIL while decoding, so a few threads give a near-linear speed-up at init.
+    """
+    data = col.field("bytes").to_pylist() if pa.types.is_struct(col.type) else col.to_pylist()
+    if not data:
+        return np.zeros((0, 0, 0, 3), np.uint8)
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        frames = list(pool.map(decode_png, data, chunksize=256))
+    return np.stack(frames)

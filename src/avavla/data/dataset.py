@@ -1,0 +1,203 @@
+"""`DemoDataset`: a torch Dataset of action-chunk samples over a LeRobot v3 folder on a local path.
+
+Everything is decoded into memory at construction (one uint8 array per camera, one array per
+feature), so a sample is a handful of numpy slices: measured ~30k samples/s single-process for
+64x64 images, far above a CPU training step (see `avavla bench loader`). mt10 x 50 episodes at
+64x64 is ~0.5 GB of pixels. DataLoader workers started by fork share these arrays copy-on-write.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import torch
+
+from avavla.data import layout
+from avavla.data.columns import from_arrow
+from avavla.data.features import (
+    ACTION_KEY, ACTION_PAD_KEY, INDEX_KEYS, PREV_ACTION_KEY, STATE_KEY, camera_of, image_key, is_image,
+)
+from avavla.data.video import decode_episode_video
+
+# Non-image features a sample carries when the dataset has them (labels are optional).
+OPTIONAL_PREFIXES = ("label.", "next.")
+
+
+def image_hw(feature: dict) -> tuple[int, int]:
+    """(height, width) of an image feature whether its shape is HWC or CHW (LeRobot allows both)."""
+    shape, names = list(feature["shape"]), feature.get("names") or []
+    if names and names[0] in ("channel", "channels"):
+        return int(shape[1]), int(shape[2])
+    return int(shape[0]), int(shape[1])
+
+
+class DemoDataset(torch.utils.data.Dataset):
+    """Demonstrations in LeRobot v3 layout, one sample per frame with the next `chunk_size` actions.
+
+    Sample keys: `observation.images.<cam>` uint8 (H, W, 3), `observation.state` float32 (S,),
+    `observation.prev_action` float32 (A,) (zeros at an episode's first frame), `action` float32
+    (chunk_size, A) padded past the episode end by repeating its last action, `action_is_pad` bool
+    (chunk_size,), `task` (instruction str), the index columns, and every `label.*` / `next.*`
+    feature the folder has (strings stay str, scalars are 0-d tensors).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        chunk_size: int = 8,
+        cameras: Sequence[str] | None = None,
+        episodes: Sequence[int] | None = None,
+        image_size: tuple[int, int] | int | None = None,
+        state_dim: int | None = None,
+        action_dim: int | None = None,
+        labels: bool = True,
+    ):
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size={chunk_size} must be >= 1")
+        self.meta = layout.load_meta(root)
+        self.chunk_size = chunk_size
+        self.cameras = self._check_cameras(cameras, image_size)
+        layout.check_feature(self.meta, STATE_KEY, ("float32", "float64"), None if state_dim is None else [state_dim])
+        layout.check_feature(self.meta, ACTION_KEY, ("float32", "float64"), None if action_dim is None else [action_dim])
+        self.episodes = self._check_episodes(episodes)
+        self.keys = self._value_keys(labels)
+        self.arrays = self._load_frames()
+        self._episode_bounds()
+
+    # ---- construction ----------------------------------------------------------------------
+
+    def _check_cameras(self, cameras, image_size) -> list[str]:
+        available = [camera_of(k) for k, f in self.meta.features.items() if is_image(f)]
+        cameras = list(available if cameras is None else cameras)
+        if not cameras:
+            raise layout.dataset_error(self.meta.root / layout.INFO_PATH, "features", "no image features", "at least one observation.images.<cam>")
+        size = (image_size, image_size) if isinstance(image_size, int) else image_size
+        for cam in cameras:
+            feat = layout.check_feature(self.meta, image_key(cam), ("image", "video"))
+            if size is not None and image_hw(feat) != tuple(size):
+                raise layout.dataset_error(self.meta.root / layout.INFO_PATH, f"features.{image_key(cam)}.shape", feat["shape"], f"height, width = {tuple(size)}")
+        return cameras
+
+    def _check_episodes(self, episodes) -> np.ndarray:
+        known = self.meta.episodes["episode_index"]
+        if episodes is None:
+            return known.copy()
+        wanted = np.asarray(sorted(set(int(e) for e in episodes)), np.int64)
+        missing = np.setdiff1d(wanted, known)
+        if len(missing):
+            raise layout.dataset_error(self.meta.root / "meta/episodes", "episode_index", missing[:10].tolist(), f"indices in 0..{known.max()}")
+        return wanted
+
+    def _value_keys(self, labels: bool) -> list[str]:
+        keys = [STATE_KEY, ACTION_KEY, *INDEX_KEYS]
+        for key, feat in self.meta.features.items():
+            if key.startswith(OPTIONAL_PREFIXES) and not is_image(feat) and (labels or not key.startswith("label.")):
+                keys.append(key)
+        return [k for k in keys if k in self.meta.features]
+
+    def _load_frames(self) -> dict[str, np.ndarray]:
+        """Read every data file holding a selected episode; keep the selected rows, sorted by index."""
+        rows = np.isin(self.meta.episodes["episode_index"], self.episodes)
+        files = sorted(set(zip(self.meta.episodes["data/chunk_index"][rows], self.meta.episodes["data/file_index"][rows])))
+        parts = [self._load_file(int(c), int(f)) for c, f in files]
+        arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        order = np.argsort(arrays["index"], kind="stable")
+        arrays = {k: v[order] for k, v in arrays.items()}
+        for cam in self.cameras:
+            if self.meta.features[image_key(cam)]["dtype"] == "video":
+                arrays[image_key(cam)] = self._load_video(cam, arrays)
+        return arrays
+
+    def _load_file(self, chunk: int, file: int) -> dict[str, np.ndarray]:
+        path = layout.require_file(self.meta.data_file(chunk, file), "frames listed in meta/episodes")
+        stored = [image_key(c) for c in self.cameras if self.meta.features[image_key(c)]["dtype"] == "image"]
+        wanted = self.keys + stored
+        names = pq.read_schema(path).names
+        for key in wanted:
+            if key not in names:
+                raise layout.dataset_error(path, key, "no such column", f"a column for every feature in info.json ({key!r})")
+        table = pq.read_table(path, columns=wanted)
+        table = table.filter(pc.is_in(table.column("episode_index"), value_set=_pa_int64(self.episodes)))
+        return {k: from_arrow(table.column(k), self.meta.features[k], k) for k in wanted}
+
+    def _load_video(self, cam: str, arrays: dict[str, np.ndarray]) -> np.ndarray:
+        key = image_key(cam)
+        h, w = image_hw(self.meta.features[key])
+        out = np.empty((len(arrays["index"]), h, w, 3), np.uint8)
+        eps = self.meta.episodes
+        for ep in self.episodes:
+            row = int(np.nonzero(eps["episode_index"] == ep)[0][0])
+            sel = np.nonzero(arrays["episode_index"] == ep)[0]
+            path = self.meta.video_file(key, int(eps[f"videos/{key}/chunk_index"][row]), int(eps[f"videos/{key}/file_index"][row]))
+            out[sel] = decode_episode_video(path, float(eps[f"videos/{key}/from_timestamp"][row]), self.meta.fps,
+                                            arrays["frame_index"][sel], (h, w))
+        return out
+
+    def _episode_bounds(self) -> None:
+        """Per frame: [start, end) of its episode as positions in this dataset's arrays."""
+        ep = self.arrays["episode_index"]
+        change = np.nonzero(np.diff(ep))[0] + 1
+        starts = np.concatenate([[0], change])
+        ends = np.concatenate([change, [len(ep)]])
+        lengths = ends - starts
+        self.start = np.repeat(starts, lengths)
+        self.end = np.repeat(ends, lengths)
+        self.tasks = self.meta.tasks
+
+    # ---- access ------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self.start)
+
+    def __getitem__(self, i: int) -> dict:
+        i = int(i)
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"index {i} out of range for {len(self)} frames")
+        i %= len(self)
+        start, end = self.start[i], self.end[i]
+        steps = np.arange(i, i + self.chunk_size)
+        actions = self.arrays[ACTION_KEY]
+        sample = {image_key(c): torch.from_numpy(self.arrays[image_key(c)][i]) for c in self.cameras}
+        for key in self.keys:
+            value = self.arrays[key][i]
+            sample[key] = value if isinstance(value, str) else torch.as_tensor(value)
+        sample[ACTION_KEY] = torch.from_numpy(actions[np.minimum(steps, end - 1)].astype(np.float32, copy=False))
+        sample[ACTION_PAD_KEY] = torch.from_numpy(steps >= end)
+        prev = actions[i - 1] if i > start else np.zeros_like(actions[i])
+        sample[PREV_ACTION_KEY] = torch.from_numpy(prev.astype(np.float32, copy=True))
+        sample[STATE_KEY] = sample[STATE_KEY].float()
+        sample["task"] = self.tasks[int(self.arrays["task_index"][i])]
+        return sample
+
+    def episode_slice(self, episode_index: int) -> slice:
+        """Positions of one episode's frames in this dataset (for rollouts and per-episode probes)."""
+        pos = np.nonzero(self.arrays["episode_index"] == episode_index)[0]
+        if not len(pos):
+            raise KeyError(f"episode {episode_index} is not in this dataset (has {len(self.episodes)} episodes)")
+        return slice(int(pos[0]), int(pos[-1]) + 1)
+
+
+def _pa_int64(values: np.ndarray):
+    import pyarrow as pa
+
+    return pa.array(values.astype(np.int64))
+
+
+def split_episodes(root: str | Path, val_fraction: float = 0.1, seed: int = 0) -> tuple[list[int], list[int]]:
+    """Train / validation episode indices, split within each task so every task is in both."""
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction={val_fraction} must be in [0, 1)")
+    eps = layout.load_meta(root).episodes
+    rng = np.random.default_rng(seed)
+    tasks = np.asarray([t[0] if len(t) else "" for t in eps["tasks"]], dtype=object)
+    train, val = [], []
+    for task in dict.fromkeys(tasks):
+        mine = rng.permutation(eps["episode_index"][tasks == task])
+        n_val = int(round(val_fraction * len(mine))) if len(mine) > 1 else 0
+        val += mine[:n_val].tolist()
+        train += mine[n_val:].tolist()
+    return sorted(int(e) for e in train), sorted(int(e) for e in val)

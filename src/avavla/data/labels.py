@@ -1,0 +1,114 @@
+"""Per-frame labels of an expert episode, derived in hindsight from the privileged state.
+
+`label.phase` (ids in avavla.data.features.PHASES). The scripted experts pick their target with
+if/elif chains on hand/object distances that differ per task, so we use one task-agnostic rule on
+the trajectory instead, made monotone over the episode (demonstrations only move forward):
+
+    reach  until the hand first comes within CONTACT_RADIUS of the object
+    grasp  from contact until the object has moved MOVE_THRESHOLD from where it was at contact
+    move   while the object travels
+    place  once the object is within SETTLE_RADIUS of where the (successful) episode leaves it
+
+Contact is measured from the object position in the 39-d state, a site on the object (the door
+handle, the drawer handle, the puck). Measured on mt10 experts: closest hand-object distance
+0.016-0.064 m (door-open 0.062), so 0.07 m catches contact in all of them; reach-v3 never touches
+its object and stays in `reach`, which is what the expert does there. "grasp" therefore means
+"in contact" for push/press tasks, whose gripper closes into a fist from the start.
+
+`label.gripper_closed` is the physical finger opening (state[3], 1.0 = open) below 0.8: it reads
+~0.4 closed on a puck and ~0.26 closed on nothing; the commanded grab effort is in action[3].
+`label.progress` is frame_index / (length - 1). `label.reasoning` is the templated text an
+explicit chain-of-thought baseline is trained to emit, e.g. "move puck; target 0.12 0.61 0.03; gripper closed".
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from avavla.data.features import PHASES
+
+CONTACT_RADIUS = 0.07  # m, hand-object distance that counts as touching
+MOVE_THRESHOLD = 0.02  # m, object displacement since contact that counts as moving it
+SETTLE_RADIUS = 0.02  # m, distance to the final object position that counts as placed
+GRIPPER_CLOSED_BELOW = 0.8  # finger opening (1.0 open) under which the gripper is closed
+
+# What the expert manipulates in each task, for the reasoning text (default "object").
+OBJECT_NOUNS = {
+    "assembly": "nut", "basketball": "ball", "bin-picking": "cube", "box-close": "lid",
+    "button-press": "button", "button-press-topdown": "button", "button-press-topdown-wall": "button",
+    "button-press-wall": "button", "coffee-button": "button", "coffee-pull": "mug", "coffee-push": "mug",
+    "dial-turn": "dial", "disassemble": "nut", "door-close": "door", "door-lock": "lock",
+    "door-open": "door", "door-unlock": "lock", "drawer-close": "drawer", "drawer-open": "drawer",
+    "faucet-close": "faucet", "faucet-open": "faucet", "hammer": "hammer", "hand-insert": "hand",
+    "handle-press": "handle", "handle-press-side": "handle", "handle-pull": "handle",
+    "handle-pull-side": "handle", "lever-pull": "lever", "peg-insert-side": "peg",
+    "peg-unplug-side": "peg", "pick-out-of-hole": "peg", "pick-place": "puck", "pick-place-wall": "puck",
+    "plate-slide": "plate", "plate-slide-back": "plate", "plate-slide-back-side": "plate",
+    "plate-slide-side": "plate", "push": "puck", "push-back": "puck", "push-wall": "puck",
+    "reach": "goal", "reach-wall": "goal", "shelf-place": "block", "soccer": "ball",
+    "stick-pull": "stick", "stick-push": "stick", "sweep": "puck", "sweep-into": "puck",
+    "window-close": "window", "window-open": "window",
+}
+
+
+def object_noun(task_name: str) -> str:
+    """The manipulated object's name for a Meta-World task ('pick-place-v3' -> 'puck')."""
+    base = task_name.rsplit("-v", 1)[0] if task_name.rsplit("-v", 1)[-1].isdigit() else task_name
+    return OBJECT_NOUNS.get(base, "object")
+
+
+def _first(mask: np.ndarray, default: int) -> int:
+    return int(np.argmax(mask)) if mask.any() else default
+
+
+def expert_phases(hand: np.ndarray, obj: np.ndarray) -> np.ndarray:
+    """Phase id per frame (T,) int64 from hand (T,3) and object (T,3) positions; see module doc."""
+    T = len(hand)
+    contact = _first(np.linalg.norm(hand - obj, axis=1) < CONTACT_RADIUS, T)
+    phases = np.zeros(T, np.int64)
+    if contact == T:
+        return phases
+    moved_from_contact = np.linalg.norm(obj - obj[contact], axis=1) > MOVE_THRESHOLD
+    moving = _first(moved_from_contact & (np.arange(T) >= contact), T)
+    settled = np.linalg.norm(obj - obj[-1], axis=1) < SETTLE_RADIUS
+    # `place` starts at the last entry into the settle radius after the object started moving.
+    unsettled_after_move = np.nonzero(~settled & (np.arange(T) >= moving))[0]
+    placing = T if moving == T else (unsettled_after_move[-1] + 1 if len(unsettled_after_move) else moving)
+    phases[contact:] = PHASES.index("grasp")
+    phases[moving:] = PHASES.index("move")
+    phases[placing:] = PHASES.index("place")
+    return phases
+
+
+def progress(length: int) -> np.ndarray:
+    """frame_index / (length - 1) as float32 (T,); a one-frame episode is at 1.0."""
+    if length == 1:
+        return np.ones(1, np.float32)
+    return (np.arange(length) / (length - 1)).astype(np.float32)
+
+
+def reasoning_text(phase: int, noun: str, target: np.ndarray, gripper_closed: bool) -> str:
+    """The templated chain-of-thought of one frame."""
+    xyz = " ".join(f"{v:.2f}" for v in target)
+    return f"{PHASES[phase]} {noun}; target {xyz}; gripper {'closed' if gripper_closed else 'open'}"
+
+
+def episode_labels(task_name: str, full_state: np.ndarray, target: np.ndarray) -> dict[str, np.ndarray]:
+    """All `label.*` columns of one episode from its (T, 39) states and (T, 3) expert targets."""
+    hand, opening, obj, goal = full_state[:, 0:3], full_state[:, 3], full_state[:, 4:7], full_state[:, 36:39]
+    phase = expert_phases(hand, obj)
+    closed = opening < GRIPPER_CLOSED_BELOW
+    noun = object_noun(task_name)
+    return {
+        "label.ee_pos": hand.astype(np.float32),
+        "label.gripper_closed": closed,
+        "label.progress": progress(len(full_state)),
+        "label.phase": phase,
+        "label.obj_pos": obj.astype(np.float32),
+        "label.goal_pos": goal.astype(np.float32),
+        "label.target_pos": target.astype(np.float32),
+        "label.full_state": full_state.astype(np.float32),
+        "label.reasoning": np.asarray(
+            [reasoning_text(p, noun, t, c) for p, t, c in zip(phase, target, closed)], dtype=object
+        ),
+    }

@@ -1,0 +1,166 @@
+"""The LeRobot v3 folder layout: file paths, metadata reading and validation.
+
+    meta/info.json                                  schema, fps, counts, path templates
+    meta/stats.json                                 per-feature mean/std/min/max/count
+    meta/tasks.parquet                              task_index -> task (instruction string)
+    meta/episodes/chunk-000/file-000.parquet        one row per episode: length, tasks, where its frames are
+    data/chunk-000/file-000.parquet                 the frames (images embedded as PNG bytes)
+
+Every problem found while reading raises a ValueError that names the file, the field, what was
+found and what was expected, so a wrong `--root` or a dataset from another pipeline fails at
+construction instead of as a shape error inside a training step.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+CODEBASE_VERSION = "v3.0"
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+CHUNKS_SIZE = 1000  # files per chunk folder, LeRobot's default
+REQUIRED_INFO = ("codebase_version", "fps", "features", "total_episodes", "total_frames", "data_path")
+
+
+@dataclass
+class DatasetMeta:
+    """Everything in meta/ of one dataset, read once."""
+
+    root: Path  # the dataset folder
+    info: dict  # meta/info.json
+    tasks: list[str]  # instruction string per task_index
+    episodes: dict[str, np.ndarray]  # meta/episodes columns, one row per episode, sorted by episode_index
+
+    @property
+    def features(self) -> dict[str, dict]:
+        return self.info["features"]
+
+    @property
+    def fps(self) -> float:
+        return float(self.info["fps"])
+
+    def data_file(self, chunk_index: int, file_index: int) -> Path:
+        return self.root / self.info["data_path"].format(chunk_index=chunk_index, file_index=file_index)
+
+    def video_file(self, key: str, chunk_index: int, file_index: int) -> Path:
+        template = self.info.get("video_path") or VIDEO_PATH
+        return self.root / template.format(video_key=key, chunk_index=chunk_index, file_index=file_index)
+
+
+def dataset_error(path: Path | str, field: str, found: object, expected: object) -> ValueError:
+    """The one error format for a bad dataset folder."""
+    return ValueError(f"{path}: field {field!r}: found {found!r}, expected {expected}")
+
+
+def require_file(path: Path, what: str) -> Path:
+    if not path.is_file():
+        raise ValueError(f"{path}: missing file ({what}); is this a LeRobot v3 dataset root?")
+    return path
+
+
+def read_info(root: Path) -> dict:
+    """meta/info.json, checked for the fields the loader relies on."""
+    path = require_file(root / INFO_PATH, "dataset schema")
+    info = json.loads(path.read_text())
+    for field in REQUIRED_INFO:
+        if field not in info:
+            raise dataset_error(path, field, "nothing", "a value (LeRobot v3 info.json)")
+    if not str(info["codebase_version"]).startswith("v3"):
+        raise dataset_error(path, "codebase_version", info["codebase_version"], f"{CODEBASE_VERSION!r}")
+    return info
+
+
+def load_meta(root: str | Path) -> DatasetMeta:
+    """Read and validate meta/ of a LeRobot v3 dataset on a local path."""
+    root = Path(root)
+    if not root.is_dir():
+        raise ValueError(f"{root}: dataset root is not a directory")
+    info = read_info(root)
+    tasks = read_tasks(root / TASKS_PATH)
+    episodes = read_episodes(root)
+    n_eps = len(episodes["episode_index"])
+    if n_eps != info["total_episodes"]:
+        raise dataset_error(root / INFO_PATH, "total_episodes", info["total_episodes"], f"{n_eps} (rows in meta/episodes)")
+    return DatasetMeta(root=root, info=info, tasks=tasks, episodes=episodes)
+
+
+# ---- tasks.parquet ----------------------------------------------------------------------------
+
+def write_tasks(path: Path, tasks: list[str]) -> None:
+    """tasks.parquet with the task string as the pandas index, as LeRobot's `pd.read_parquet` expects."""
+    table = pa.table({"task": pa.array(tasks, pa.string()), "task_index": pa.array(range(len(tasks)), pa.int64())})
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": None},
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.0",
+    }
+    table = table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+
+
+def read_tasks(path: Path) -> list[str]:
+    """Instruction strings ordered by task_index; accepts the task as a column or a pandas index."""
+    table = pq.read_table(require_file(path, "task strings"))
+    names = table.column_names
+    task_col = next((c for c in ("task", "__index_level_0__") if c in names), None)
+    if task_col is None or "task_index" not in names:
+        raise dataset_error(path, "columns", names, "'task_index' and 'task' (column or pandas index)")
+    order = np.argsort(table.column("task_index").to_numpy())
+    tasks = [str(t) for t in np.asarray(table.column(task_col).to_pylist(), dtype=object)[order]]
+    if sorted(table.column("task_index").to_pylist()) != list(range(len(tasks))):
+        raise dataset_error(path, "task_index", sorted(table.column("task_index").to_pylist())[:10], "0..n_tasks-1")
+    return tasks
+
+
+# ---- meta/episodes ----------------------------------------------------------------------------
+
+EPISODE_COLUMNS = ("episode_index", "length", "data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index")
+
+
+def read_episodes(root: Path) -> dict[str, np.ndarray]:
+    """All meta/episodes/*/*.parquet rows as column arrays sorted by episode_index."""
+    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise ValueError(f"{root / 'meta' / 'episodes'}: missing file (episode index, e.g. chunk-000/file-000.parquet)")
+    table = pa.concat_tables([pq.read_table(f) for f in files], promote_options="permissive")
+    for col in EPISODE_COLUMNS:
+        if col not in table.column_names:
+            raise dataset_error(files[0], col, "no such column", f"columns {list(EPISODE_COLUMNS)}")
+    order = np.argsort(table.column("episode_index").to_numpy())
+    out = {}
+    for name in table.column_names:
+        col = table.column(name)
+        if pa.types.is_list(col.type) or pa.types.is_large_list(col.type) or pa.types.is_fixed_size_list(col.type):
+            out[name] = np.asarray(col.to_pylist(), dtype=object)[order]
+        else:
+            out[name] = col.to_numpy(zero_copy_only=False)[order]
+    return out
+
+
+def check_feature(meta: DatasetMeta, key: str, dtype: tuple[str, ...] | None = None, shape: list[int] | None = None) -> dict:
+    """The feature `key` of info.json, checked against what the caller needs."""
+    path = meta.root / INFO_PATH
+    if key not in meta.features:
+        raise dataset_error(path, f"features.{key}", "no such feature", f"one of {sorted(meta.features)}")
+    feat = meta.features[key]
+    if dtype is not None and feat["dtype"] not in dtype:
+        raise dataset_error(path, f"features.{key}.dtype", feat["dtype"], " or ".join(dtype))
+    if shape is not None and list(feat["shape"]) != list(shape):
+        raise dataset_error(path, f"features.{key}.shape", feat["shape"], list(shape))
+    return feat
