@@ -1,0 +1,214 @@
+"""`avavla bench latency`: the paper's latency table, measured side by side in one run.
+
+Batch 1: direct (depth 1), fixed depths 3 / 5 / 10 and adaptive exit, each through the public
+`policy.infer` (numpy in, numpy out). Batch 32: dynamic batching against synchronous execution
+with exit depths spread over 1..10. The configurations are interleaved call by call so that
+machine noise hits them alike. With `--policy DIR` the adaptive row uses the trained gate; a
+fresh model's gate is uncalibrated, so there the exit depths are scheduled (`exit_at`) while the
+gate is still evaluated every iteration, and the JSON says which (`exit_source`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shlex
+import sys
+import time
+
+import numpy as np
+import torch
+
+from avavla.config import AVAConfig
+from avavla.policy import AVAPolicy
+from avavla.policy.inputs import check_observation
+from avavla.utils.fake import fake_obs
+
+TARGETS = {"adaptive_over_direct_max": 1.15, "iteration_over_encoder_max": 0.25, "dynamic_reduction_min": 0.40}
+
+
+def _summary(ms: list[float]) -> dict:
+    a = np.asarray(ms)
+    return {"mean_ms": float(a.mean()), "p50_ms": float(np.percentile(a, 50)), "p90_ms": float(np.percentile(a, 90)),
+            "hz": float(1e3 / a.mean())}
+
+
+def _interleaved(fns: dict, n: int, warmup: int) -> dict[str, list[float]]:
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(n):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(1e3 * (time.perf_counter() - t0))
+    return times
+
+
+def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, trained_gate: bool) -> dict:
+    cfg = policy.config
+    obs = fake_obs(cfg, None)
+    policy.reset()
+    steps_used: list[int] = []
+
+    def run(depth: int | None):
+        def fn():
+            if depth is None:  # adaptive
+                policy.set_exit(tau=cfg.tau, min_steps=cfg.min_steps, max_steps=cfg.max_steps)
+                if trained_gate:
+                    out = policy.infer(obs)
+                else:
+                    out = _infer_scheduled(policy, obs, adaptive_depth)
+                steps_used.append(int(out["reasoning_steps"]))
+            else:
+                policy.set_exit(tau=2.0, min_steps=depth, max_steps=depth)  # tau > 1: never exits early
+                policy.infer(obs)
+        return fn
+
+    validated = check_observation(obs, cfg, batched=False)
+    fns = {"direct": run(1), "fixed_3": run(3), "fixed_5": run(5), "fixed_10": run(10), "adaptive": run(None),
+           "encoder": lambda: policy._context(validated, carried=True)}
+    with torch.inference_mode():
+        times = _interleaved(fns, n, warmup)
+    rows = {k: _summary(v) for k, v in times.items()}
+    rows["adaptive"]["mean_steps"] = float(np.mean(steps_used[-n:]))
+    for d, key in ((1, "direct"), (3, "fixed_3"), (5, "fixed_5"), (10, "fixed_10")):
+        rows[key]["mean_steps"] = float(d)
+    iteration_ms = (rows["fixed_10"]["p50_ms"] - rows["direct"]["p50_ms"]) / 9
+    return {"rows": rows, "iteration_ms": iteration_ms,
+            "exit_source": "gate" if trained_gate else f"schedule (exit at {adaptive_depth}, gate evaluated)"}
+
+
+def _infer_scheduled(policy: AVAPolicy, obs: dict, depth: int) -> dict:
+    """policy.infer's path with the exit depth forced; the gate still runs every iteration."""
+    validated = check_observation(obs, policy.config, batched=False)
+    ctx, result, _ = policy.reason(validated, exit_at=torch.full((1,), depth))
+    actions = policy.normalizer.unaction(policy.model.act(result.z, ctx).mean.float())
+    return {"actions": actions[0].numpy(), "reasoning_steps": result.steps[0].item()}
+
+
+def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int = 0) -> dict:
+    """Per-sample latency (observation in -> that sample's action out) at batch `batch`.
+
+    Dynamic: a sample's action is decoded the moment it exits (paper appendix, Inference
+    Optimization). Synchronous: every sample waits for the slowest, then the whole batch decodes.
+    Also reports the batch makespan (time until the last action) for both.
+    """
+    cfg = policy.config
+    policy.reset()  # a new stream of observations with another batch size
+    obs = check_observation(fake_obs(cfg, batch), cfg, batched=True)
+    exit_at = torch.as_tensor(np.random.default_rng(seed).integers(1, 11, size=batch))  # spread over 1..10
+    # per-sample latency from the observation (end to end) and from the end of encoding (reasoning
+    # stage, the part dynamic batching changes; the encoder pass is the same batch-32 pass in both)
+    lat = {f"{m}_{s}": [] for m in ("dynamic", "synchronous") for s in ("e2e", "reasoning")}
+
+    def run(dynamic: bool):
+        mode = "dynamic" if dynamic else "synchronous"
+
+        def fn():
+            t0 = time.perf_counter()
+            done_at = torch.zeros(batch, dtype=torch.float64)
+
+            def on_exit(rows, z, ctx):
+                policy.model.act(z, ctx)
+                done_at[rows] = time.perf_counter()
+
+            ctx = policy._context(obs, carried=True)
+            t_enc = time.perf_counter()
+            result = policy.model.reason(ctx, 2.0, 1, 10, dynamic=dynamic, exit_at=exit_at,
+                                         on_exit=on_exit if dynamic else None)
+            if not dynamic:
+                policy.model.act(result.z, ctx)
+                done_at[:] = time.perf_counter()
+            lat[f"{mode}_e2e"].append(1e3 * (done_at.mean().item() - t0))
+            lat[f"{mode}_reasoning"].append(1e3 * (done_at.mean().item() - t_enc))
+        return fn
+
+    with torch.inference_mode():
+        makespan = _interleaved({"dynamic": run(True), "synchronous": run(False)}, n, warmup)
+    rows = {k: _summary(v[-n:]) for k, v in lat.items()}
+    for m in ("dynamic", "synchronous"):
+        rows[f"{m}_e2e"]["makespan_mean_ms"] = float(np.mean(makespan[m]))
+    red = {s: 1.0 - rows[f"dynamic_{s}"]["mean_ms"] / rows[f"synchronous_{s}"]["mean_ms"] for s in ("e2e", "reasoning")}
+    return {"batch_size": batch, "exit_depths_mean": float(exit_at.float().mean()), "rows": rows,
+            "reasoning_latency_reduction": red["reasoning"], "e2e_latency_reduction": red["e2e"],
+            "makespan_ratio": rows["dynamic_e2e"]["makespan_mean_ms"] / rows["synchronous_e2e"]["makespan_mean_ms"]}
+
+
+def run_benchmark(policy: AVAPolicy, n: int = 200, warmup: int = 20, adaptive_depth: int = 2,
+                  trained_gate: bool = False, batch: int = 32) -> dict:
+    policy.eval()
+    b1 = bench_batch1(policy, n, warmup, adaptive_depth, trained_gate)
+    b32 = bench_batch32(policy, max(n // 4, 10), max(warmup // 4, 3), batch)
+    r = b1["rows"]
+    ratios = {"adaptive_over_direct": r["adaptive"]["mean_ms"] / r["direct"]["mean_ms"],
+              "iteration_over_encoder": b1["iteration_ms"] / r["encoder"]["p50_ms"],
+              **{f"fixed_{d}_over_direct": r[f"fixed_{d}"]["mean_ms"] / r["direct"]["mean_ms"] for d in (3, 5, 10)},
+              "dynamic_reduction": b32["reasoning_latency_reduction"],
+              "dynamic_reduction_e2e": b32["e2e_latency_reduction"]}
+    checks = {"adaptive_over_direct": ratios["adaptive_over_direct"] <= TARGETS["adaptive_over_direct_max"],
+              "iteration_over_encoder": ratios["iteration_over_encoder"] <= TARGETS["iteration_over_encoder_max"],
+              "dynamic_reduction": ratios["dynamic_reduction"] >= TARGETS["dynamic_reduction_min"]}
+    return {"batch1": b1, "batch32": b32, "ratios": ratios, "targets": TARGETS, "meets_target": checks,
+            "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+                        "device": policy.config.device, "preset": policy.config.preset}}
+
+
+def format_report(res: dict, command: str) -> str:
+    lines = ["batch 1 (policy.infer, numpy in/out)",
+             f"{'mode':<10} {'steps':>6} {'mean ms':>8} {'p50 ms':>8} {'p90 ms':>8} {'Hz':>8} {'x direct':>9}"]
+    rows = res["batch1"]["rows"]
+    for name in ("direct", "fixed_3", "fixed_5", "fixed_10", "adaptive"):
+        r = rows[name]
+        lines.append(f"{name:<10} {r['mean_steps']:>6.2f} {r['mean_ms']:>8.3f} {r['p50_ms']:>8.3f} {r['p90_ms']:>8.3f} "
+                     f"{r['hz']:>8.1f} {r['mean_ms'] / rows['direct']['mean_ms']:>9.3f}")
+    lines.append(f"encoder pass p50 {rows['encoder']['p50_ms']:.3f} ms; one reasoning iteration "
+                 f"{res['batch1']['iteration_ms']:.3f} ms = {res['ratios']['iteration_over_encoder']:.2f}x encoder")
+    lines.append(f"adaptive exit source: {res['batch1']['exit_source']}")
+    b = res["batch32"]
+    lines.append(f"\nbatch {b['batch_size']} (exit depths uniform over 1..10, mean {b['exit_depths_mean']:.1f})")
+    for m in ("dynamic", "synchronous"):
+        e2e, rs = b["rows"][f"{m}_e2e"], b["rows"][f"{m}_reasoning"]
+        lines.append(f"{m:<12} per-sample latency: end to end {e2e['mean_ms']:.3f} ms, reasoning stage "
+                     f"{rs['mean_ms']:.3f} ms; batch makespan {e2e['makespan_mean_ms']:.3f} ms")
+    lines.append(f"dynamic batching cuts mean per-sample latency by {100 * b['reasoning_latency_reduction']:.1f}% in "
+                 f"the reasoning stage, {100 * b['e2e_latency_reduction']:.1f}% end to end "
+                 f"(makespan x{b['makespan_ratio']:.2f})")
+    lines.append("\ntargets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in res["meets_target"].items()))
+    lines.append(f"reproduce: {command}")
+    return "\n".join(lines)
+
+
+def cli_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="avavla bench latency", description=__doc__.split("\n")[0])
+    ap.add_argument("--policy", help="checkpoint folder (default: a fresh model of --preset)")
+    ap.add_argument("--preset", default="small", help="preset of the fresh model")
+    ap.add_argument("--device", default=None, help="cpu / cuda (default: the config's)")
+    ap.add_argument("--n", type=int, default=200, help="timed calls per configuration")
+    ap.add_argument("--warmup", type=int, default=20)
+    ap.add_argument("--adaptive-depth", type=int, default=2, help="scheduled exit depth for a fresh model's gate")
+    ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
+    ap.add_argument("--json", help="write every figure to this JSON file")
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    overrides = {"device": args.device} if args.device else {}
+    if args.policy:
+        policy = AVAPolicy.from_pretrained(args.policy, **overrides)
+    else:
+        policy = AVAPolicy(AVAConfig.preset(args.preset, **overrides))
+    res = run_benchmark(policy, args.n, args.warmup, args.adaptive_depth, trained_gate=bool(args.policy))
+    command = "avavla bench latency " + shlex.join(argv)
+    res["command"] = command
+    print(format_report(res, command))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli_main(sys.argv[1:]))

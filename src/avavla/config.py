@@ -1,0 +1,194 @@
+"""Typed configuration of the AVA-VLA model, with named presets.
+
+`small` (the default) trains on a 2-core CPU in minutes; `paper` has the sizes of the paper's
+appendix "Network Architectures". Every field documents itself in one line; `__post_init__`
+rejects combinations that cannot work, naming the values.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from avavla.utils.names import lookup
+
+ACTION_HEADS = ("l1", "gaussian", "bins")
+HISTORY_PARTS = ("action", "latent")
+# names of avavla.model.backbones' registries, checked here so a bad config fails before any build
+VISION_BACKBONES = ("cnn", "hf-siglip", "hf-dinov2", "hf-siglip-dinov2")
+TEXT_BACKBONES = ("builtin", "hf-text")
+
+
+@dataclass
+class AVAConfig:
+    # --- observation / action interface
+    cameras: tuple[str, ...] = ("corner2",)  # camera names; images arrive as observation.images.<cam>
+    image_size: int = 64  # square image side the encoder expects (uint8 HxWx3 input)
+    state_dim: int = 4  # proprioception size (Meta-World: hand xyz + gripper)
+    action_dim: int = 4  # env action size
+    chunk_size: int = 8  # actions predicted per control step (action chunk H)
+    n_action_steps: int = 4  # actions of a chunk executed before re-planning (select_action queue)
+    history: tuple[str, ...] = ("action",)  # what of h_{t-1} enters the encoder: "action", "latent"
+
+    # --- multimodal encoder psi
+    vision_backbone: str = "cnn"  # backbone registry name (see avavla.model.backbones)
+    vision_path: str | None = None  # local folder of pretrained weights for hf-* backbones
+    text_backbone: str = "builtin"  # "builtin" hashing tokenizer + embedding, or "hf-text"
+    text_path: str | None = None  # local folder of a transformers text encoder for "hf-text"
+    freeze_pretrained: bool = True  # keep pretrained backbone weights frozen (paper freezes the LM)
+    d_model: int = 128  # token width of o~ shared by every modality
+    cnn_channels: tuple[int, ...] = (32, 64, 64, 128)  # conv widths of the built-in CNN
+    vision_tokens_side: int = 4  # the CNN feature map is pooled to side x side tokens per camera
+    vocab_size: int = 4096  # hash buckets of the built-in word tokenizer
+    max_text_tokens: int = 16  # instruction tokens kept (longer instructions are truncated)
+    text_layers: int = 1  # transformer layers of the built-in instruction encoder
+
+    # --- latent reasoning (pi_phi, f_theta, g_omega)
+    latent_dim: int = 128  # z width (the GRU hidden size; paper: 1024)
+    update_dim: int = 64  # u in R^update_dim (paper: 64)
+    reasoning_layers: int = 1  # transformer blocks of pi_phi (paper: 4; 1 keeps an iteration cheap on CPU)
+    reasoning_heads: int = 4  # attention heads of pi_phi (paper: 8)
+    reasoning_width: int = 128  # pi_phi hidden width (paper: 512)
+    log_std_init: float = -1.0  # initial log sigma of pi_phi (std ~0.37)
+    log_std_min: float = -5.0  # clamp of pi_phi's log sigma, keeps log-probs finite
+    log_std_max: float = 1.0
+    gate_hidden: int = 128  # exit gate MLP width
+    tau: float = 0.55  # exit threshold: stop when g_omega(z) > tau (paper sec. 3.5)
+    min_steps: int = 1  # reasoning iterations always run before the gate may exit
+    max_steps: int = 10  # K_max: iterations when the gate never fires
+    train_steps: int = 4  # iterations unrolled in BC / warmup forward passes
+    deep_supervision: bool = True  # action loss at every iteration, so any exit depth acts well
+
+    # --- action head pi_psi and critic
+    action_head: str = "l1"  # "l1" regression, "gaussian" (PPO), "bins" (paper main text softmax)
+    head_hidden: int = 256  # action head MLP width
+    head_layers: int = 4  # action head MLP depth (paper: 4, ReLU)
+    n_bins: int = 256  # per-dimension bins of the "bins" head
+    critic_hidden: int = 256  # critic V(z) MLP width
+
+    # --- runtime
+    device: str = "cpu"  # "cpu", "cuda", "cuda:1", ...
+    dtype: str = "float32"  # parameter dtype; autocast_bf16 adds bf16 autocast on CUDA
+    autocast_bf16: bool = True  # bf16 autocast for inference/training on CUDA (ignored on CPU)
+    preset: str = "small"  # name this config was built from (informational)
+
+    def __post_init__(self) -> None:
+        self.cameras = tuple(self.cameras)
+        self.history = tuple(self.history)
+        self.cnn_channels = tuple(self.cnn_channels)
+        if not self.cameras:
+            raise ValueError("cameras=() is empty; give at least one camera name")
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(f"n_action_steps={self.n_action_steps} > chunk_size={self.chunk_size}")
+        if not 1 <= self.min_steps <= self.max_steps:
+            raise ValueError(
+                f"need 1 <= min_steps <= max_steps, got min_steps={self.min_steps}, max_steps={self.max_steps}"
+            )
+        if not 1 <= self.train_steps <= self.max_steps:
+            raise ValueError(f"train_steps={self.train_steps} must be in [1, max_steps={self.max_steps}]")
+        if self.reasoning_width % self.reasoning_heads:
+            raise ValueError(
+                f"reasoning_width={self.reasoning_width} is not divisible by reasoning_heads={self.reasoning_heads}"
+            )
+        if self.action_head not in ACTION_HEADS:
+            lookup("action_head", self.action_head, dict.fromkeys(ACTION_HEADS))
+        lookup("vision backbone", self.vision_backbone, dict.fromkeys(VISION_BACKBONES))
+        lookup("text backbone", self.text_backbone, dict.fromkeys(TEXT_BACKBONES))
+        for part in self.history:
+            if part not in HISTORY_PARTS:
+                lookup("history part", part, dict.fromkeys(HISTORY_PARTS))
+        if self.dtype not in ("float32", "bfloat16", "float16"):
+            raise ValueError(f"dtype={self.dtype!r}; expected 'float32', 'bfloat16' or 'float16'")
+        positive = ("image_size", "state_dim", "action_dim", "chunk_size", "n_action_steps", "d_model",
+                    "latent_dim", "update_dim", "reasoning_layers", "head_layers", "vision_tokens_side")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
+        if self.image_size < 2 ** len(self.cnn_channels):
+            raise ValueError(
+                f"image_size={self.image_size} is too small for {len(self.cnn_channels)} stride-2 conv layers"
+            )
+
+    # --- presets and (de)serialisation
+    @classmethod
+    def preset(cls, name: str = "small", **overrides) -> AVAConfig:
+        """A named preset with field overrides: AVAConfig.preset("paper", device="cuda")."""
+        base = lookup("preset", name, PRESETS)
+        return cls(**{**base, "preset": name, **overrides})
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> AVAConfig:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - fields)
+        if unknown:
+            lookup("config field", unknown[0], dict.fromkeys(fields))
+        return cls(**data)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> AVAConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def with_overrides(self, overrides: dict) -> AVAConfig:
+        """A copy with fields replaced (validated again)."""
+        return AVAConfig.from_dict({**self.to_dict(), **overrides})
+
+    @property
+    def n_tokens(self) -> int:
+        """Number of tokens in o~: vision per camera, text, state, history."""
+        vision = len(self.cameras) * self.vision_tokens_side**2
+        return vision + self.max_text_tokens + 1 + (1 if self.history else 0)
+
+
+PRESETS: dict[str, dict] = {
+    "small": {},
+    # Sizes from the paper's appendix (Network Architectures): pi_phi 4 layers / 8 heads / width 512,
+    # U = R^64, GRU width 1024, 768-d visual and language features, 4-layer ReLU action head.
+    "paper": dict(
+        d_model=768,
+        latent_dim=1024,
+        update_dim=64,
+        reasoning_layers=4,
+        reasoning_heads=8,
+        reasoning_width=512,
+        gate_hidden=512,
+        head_hidden=1024,
+        head_layers=4,
+        critic_hidden=1024,
+        image_size=224,
+        cnn_channels=(64, 128, 256, 512),
+        vision_tokens_side=8,
+        max_text_tokens=32,
+        text_layers=2,
+        vocab_size=32000,
+    ),
+    # The smallest model that runs the whole code path; for tests.
+    "tiny": dict(
+        d_model=32,
+        latent_dim=32,
+        update_dim=8,
+        reasoning_layers=1,
+        reasoning_heads=2,
+        reasoning_width=32,
+        gate_hidden=32,
+        head_hidden=32,
+        head_layers=2,
+        critic_hidden=32,
+        image_size=32,
+        cnn_channels=(8, 16),
+        vision_tokens_side=2,
+        max_text_tokens=8,
+        vocab_size=256,
+        chunk_size=4,
+        n_action_steps=2,
+        max_steps=6,
+        train_steps=3,
+    ),
+}

@@ -1,0 +1,85 @@
+"""Multimodal encoder psi: cameras, instruction, proprioception and history -> tokens o~.
+
+Computed once per control step. The instruction's tokens are cached per string in eval mode:
+an instruction does not change within an episode, so a control step pays only for the images,
+the state MLP and the history projection.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from avavla.config import AVAConfig
+from avavla.model.backbones import build_text_backbone, build_vision_backbone
+
+
+@dataclass
+class EncodedObs:
+    tokens: torch.Tensor  # (B, N, D) o~
+    valid: torch.Tensor  # (B, N) bool, False on padded text tokens
+    pooled: torch.Tensor  # (B, D) masked mean of tokens, the action head's and init's view of o~
+
+    @property
+    def attn_bias(self) -> torch.Tensor:
+        """(B, 1, 1, N) additive attention mask: 0 where valid, -inf on padding."""
+        zeros = torch.zeros(self.valid.shape, dtype=self.tokens.dtype, device=self.tokens.device)
+        return zeros.masked_fill(~self.valid, float("-inf"))[:, None, None, :]
+
+    def select(self, idx: torch.Tensor) -> EncodedObs:
+        return EncodedObs(self.tokens.index_select(0, idx), self.valid.index_select(0, idx),
+                          self.pooled.index_select(0, idx))
+
+
+class MultimodalEncoder(nn.Module):
+    MODALITIES = ("vision", "text", "state", "history")
+
+    def __init__(self, cfg: AVAConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.vision = build_vision_backbone(cfg)
+        self.text = build_text_backbone(cfg)
+        D = cfg.d_model
+        self.state_mlp = nn.Sequential(nn.Linear(cfg.state_dim, D), nn.GELU(), nn.Linear(D, D))
+        history_in = ("action" in cfg.history) * cfg.action_dim + ("latent" in cfg.history) * cfg.latent_dim
+        self.history_proj = nn.Linear(history_in, D) if history_in else None
+        self.camera_embed = nn.Parameter(torch.zeros(len(cfg.cameras), 1, D))
+        self.type_embed = nn.Parameter(torch.zeros(len(self.MODALITIES), D))
+        nn.init.normal_(self.camera_embed, std=0.02)
+        nn.init.normal_(self.type_embed, std=0.02)
+        self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def train(self, mode: bool = True):
+        self._text_cache.clear()  # cached text tokens are stale once weights may change
+        return super().train(mode)
+
+    def encode_text(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.training:
+            return self.text(texts)
+        missing = sorted({t for t in texts if t not in self._text_cache})
+        if missing:
+            tokens, valid = self.text(missing)
+            self._text_cache.update({t: (tokens[i], valid[i]) for i, t in enumerate(missing)})
+        rows = [self._text_cache[t] for t in texts]
+        return torch.stack([r[0] for r in rows]), torch.stack([r[1] for r in rows])
+
+    def forward(self, images: list[torch.Tensor], state: torch.Tensor, texts: list[str],
+                history: torch.Tensor | None) -> EncodedObs:
+        """images: per camera uint8 (B, H, W, 3); state (B, S) normalised; history (B, Hh) or None."""
+        te = self.type_embed
+        parts = [self.vision(img) + self.camera_embed[i] + te[0] for i, img in enumerate(images)]
+        text, text_valid = self.encode_text(texts)
+        parts.append(text.to(state.dtype) + te[1])
+        parts.append((self.state_mlp(state) + te[2])[:, None])
+        if self.history_proj is not None:
+            parts.append((self.history_proj(history) + te[3])[:, None])
+        tokens = torch.cat(parts, dim=1)  # (B, N, D)
+        B, N = tokens.shape[:2]
+        valid = torch.ones(B, N, dtype=torch.bool, device=tokens.device)
+        start = sum(p.shape[1] for p in parts[: len(images)])
+        valid[:, start : start + text.shape[1]] = text_valid
+        w = valid.unsqueeze(-1).to(tokens.dtype)
+        pooled = (tokens * w).sum(1) / w.sum(1)  # (B, D)
+        return EncodedObs(tokens, valid, pooled)

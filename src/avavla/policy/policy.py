@@ -1,0 +1,223 @@
+"""AVAPolicy: the public contract around AVAModel (LeRobot-style wrapper, openpi-style `infer`).
+
+The wrapper owns normalisation, the action queue, the history h_{t-1} carried between control
+steps, device placement and checkpoints; the nn.Modules own tensors.
+
+    policy = AVAPolicy.from_pretrained("runs/demo/calibrate")
+    out = policy.infer({"observation.images.corner2": img, "observation.state": s, "task": "open the drawer"})
+    out["actions"]            # (chunk, action_dim) numpy
+    out["reasoning_steps"]    # iterations the exit gate let this sample run
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+from avavla.config import AVAConfig
+from avavla.model.ava import AVAModel, ReasoningContext, ReasoningResult
+from avavla.policy.inputs import check_observation, check_vector, is_batched
+from avavla.policy.normalize import Normalizer
+from avavla.utils.io import atomic_dir
+
+CONFIG_NAME, WEIGHTS_NAME, STATS_NAME = "config.json", "model.safetensors", "stats.json"
+
+
+class AVAPolicy(nn.Module):
+    name = "ava"
+
+    def __init__(self, config: AVAConfig | None = None, stats: dict | None = None):
+        super().__init__()
+        self.config = config or AVAConfig()
+        self.model = AVAModel(self.config)
+        self.normalizer = Normalizer(self.config, stats)
+        self.to(device=self.config.device, dtype=getattr(torch, self.config.dtype))
+        self.normalizer.float()  # stats stay float32 whatever the parameter dtype
+        self.tau, self.min_steps, self.max_steps = self.config.tau, self.config.min_steps, self.config.max_steps
+        self.last_info: dict = {}
+        self.reset()
+
+    @property
+    def device(self) -> torch.device:
+        return self.normalizer.state_mean.device
+
+    # ------------------------------------------------------------------ episode state
+    def reset(self) -> None:
+        """Call at every episode start: clears the action queue and the carried history."""
+        self._queue: deque[torch.Tensor] = deque()
+        self._history: dict[str, torch.Tensor] = {}
+
+    def set_exit(self, tau: float | None = None, min_steps: int | None = None, max_steps: int | None = None) -> None:
+        """Change the exit rule at inference (threshold sweeps, fixed-depth runs)."""
+        self.tau = self.tau if tau is None else float(tau)
+        self.min_steps = self.min_steps if min_steps is None else int(min_steps)
+        self.max_steps = self.max_steps if max_steps is None else int(max_steps)
+        if not 1 <= self.min_steps <= self.max_steps:
+            raise ValueError(f"need 1 <= min_steps <= max_steps, got {self.min_steps}, {self.max_steps}")
+
+    def _autocast(self):
+        if self.device.type == "cuda" and self.config.autocast_bf16:
+            return torch.autocast("cuda", dtype=torch.bfloat16)
+        return contextlib.nullcontext()
+
+    # ------------------------------------------------------------------ encoding
+    def _history_vector(self, obs: dict, B: int, carried: bool) -> torch.Tensor | None:
+        """[normalised a_{t-1}; z_{t-1}] from the batch, else (inference) the carried history."""
+        parts = []
+        for part, key, dim in (("action", "observation.prev_action", self.config.action_dim),
+                               ("latent", "observation.prev_latent", self.config.latent_dim)):
+            if part not in self.config.history:
+                continue
+            x = obs.get(key)
+            if x is None and carried:
+                x = self._history.get(key, torch.zeros(B, dim))
+                if x.shape[0] != B:
+                    raise ValueError(f"batch size changed from {x.shape[0]} to {B} without reset()")
+            if x is None:
+                raise ValueError(f"missing key {key!r}: history={self.config.history} needs it in training batches")
+            x = x.to(self.device)
+            parts.append(self.normalizer.action(x) if part == "action" else x)
+        return torch.cat(parts, dim=-1) if parts else None
+
+    def _context(self, obs: dict, carried: bool) -> ReasoningContext:
+        dev = self.device
+        images = [img.to(dev, non_blocking=True) for img in obs["images"]]
+        state = self.normalizer.state(obs["state"].to(dev)).to(self.model.init[0].weight.dtype)
+        history = self._history_vector(obs, state.shape[0], carried)
+        history = None if history is None else history.to(state.dtype)
+        return self.model.context(self.model.encoder(images, state, obs["tasks"], history))
+
+    # ------------------------------------------------------------------ training
+    def forward(self, batch: dict, u_mode: str = "zero", smoothness_weight: float = 0.0,
+                n_steps: int | None = None) -> tuple[torch.Tensor, dict]:
+        """Action-chunk loss through the latent path: (loss, logs).
+
+        u_mode="zero" is Stage 1 (BC, the reasoning policy silent); "mean" or "sample" with
+        smoothness_weight = lambda2 is Stage 2 (latent warmup). With deep supervision the action
+        loss averages over every iteration's latent, so any exit depth gives a trained action.
+        """
+        obs = check_observation(batch, self.config, batched=True)
+        target = self._action_target(batch)
+        is_pad = batch.get("action_is_pad")
+        is_pad = torch.zeros(target.shape[:2], dtype=torch.bool) if is_pad is None else torch.as_tensor(is_pad)
+        with self._autocast():
+            ctx = self._context(obs, carried=False)
+            z0, steps = self.model.unroll(ctx, n_steps or self.config.train_steps, u_mode)
+            latents = [s.z for s in steps] if self.config.deep_supervision else [steps[-1].z]
+            per_depth = torch.stack([self.model.action_head.loss(self.model.act(z, ctx), target, is_pad.to(self.device))
+                                     for z in latents])  # (K, B)
+            action_loss = per_depth.mean()
+            smooth = torch.stack([s.dz.float().pow(2).sum(-1) for s in steps]).mean()
+            loss = action_loss + smoothness_weight * smooth
+        logs = {"loss": loss.item(), "action_loss": action_loss.item(), "final_depth_loss": per_depth[-1].mean().item(),
+                "smoothness": smooth.item()}
+        return loss, logs
+
+    def _action_target(self, batch: dict) -> torch.Tensor:
+        """Normalised action chunk (B, H, A) from batch['action']."""
+        if "action" not in batch:
+            raise ValueError(f"missing key 'action': expected a float (B, {self.config.chunk_size}, "
+                             f"{self.config.action_dim}) chunk; got keys {sorted(batch)}")
+        a = torch.as_tensor(batch["action"])
+        H, A = self.config.chunk_size, self.config.action_dim
+        if not a.is_floating_point() or a.ndim != 3 or tuple(a.shape[1:]) != (H, A):
+            raise ValueError(f"'action': expected float (B, {H}, {A}); got shape {tuple(a.shape)} dtype {a.dtype}")
+        if not torch.isfinite(a).all():
+            raise ValueError("'action' contains NaN or inf")
+        return self.normalizer.action(a.float().to(self.device))
+
+    # ------------------------------------------------------------------ inference
+    @torch.inference_mode()
+    def reason(self, obs: dict, exit_at: torch.Tensor | None = None, dynamic: bool = True
+               ) -> tuple[ReasoningContext, ReasoningResult, dict]:
+        """Encode and run the early-exit loop on a validated observation; returns timings (ms) too."""
+        sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
+        t0 = time.perf_counter()
+        with self._autocast():
+            ctx = self._context(obs, carried=True)
+            sync()
+            t1 = time.perf_counter()
+            result = self.model.reason(ctx, self.tau, self.min_steps, self.max_steps, dynamic=dynamic, exit_at=exit_at)
+            sync()
+        t2 = time.perf_counter()
+        return ctx, result, {"encode_ms": 1e3 * (t1 - t0), "reason_ms": 1e3 * (t2 - t1)}
+
+    @torch.inference_mode()
+    def _predict(self, obs: dict, n_executed: int) -> torch.Tensor:
+        t0 = time.perf_counter()
+        ctx, result, timing = self.reason(obs)
+        t1 = time.perf_counter()
+        with self._autocast():
+            chunk = self.normalizer.unaction(self.model.act(result.z, ctx).mean.float())  # (B, H, A)
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+        timing["head_ms"] = 1e3 * (time.perf_counter() - t1)
+        timing["infer_ms"] = 1e3 * (time.perf_counter() - t0)
+        # h_{t-1} for the next control step: the last action the caller executes, and z_final
+        self._history = {"observation.prev_action": chunk[:, n_executed - 1].cpu(),
+                         "observation.prev_latent": result.z.float().cpu()}
+        self.last_info = {"reasoning_steps": result.steps.cpu(), "exit_scores": result.exit_scores.cpu(), "timing": timing}
+        return chunk
+
+    def predict_action_chunk(self, batch: dict) -> torch.Tensor:
+        """(B, chunk_size, action_dim) unnormalised actions for a batched observation."""
+        return self._predict(check_observation(batch, self.config, batched=True), self.config.n_action_steps)
+
+    def select_action(self, batch: dict) -> torch.Tensor:
+        """(B, action_dim): the next action from the queue, re-planning every n_action_steps."""
+        if not self._queue:
+            chunk = self.predict_action_chunk(batch)
+            self._queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
+        return self._queue.popleft()
+
+    def infer(self, obs: dict) -> dict:
+        """Numpy in, numpy out (openpi's BasePolicy.infer); one observation or a batch.
+
+        Returns actions (chunk, A) or (B, chunk, A), reasoning_steps, exit_scores and timing (ms).
+        """
+        batched = is_batched(obs, self.config)
+        chunk = self._predict(check_observation(obs, self.config, batched=batched), self.config.n_action_steps)
+        info = self.last_info
+        out = {"actions": chunk.cpu().numpy().astype(np.float32),
+               "reasoning_steps": info["reasoning_steps"].numpy(),
+               "exit_scores": info["exit_scores"].numpy().astype(np.float32)}
+        if not batched:
+            out = {k: v[0] for k, v in out.items()}
+        out["timing"] = dict(info["timing"])
+        return out
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """config.json + model.safetensors (weights and normalisation stats) + stats.json, atomically."""
+        directory = Path(directory)
+        with atomic_dir(directory) as tmp:
+            self.config.save(tmp / CONFIG_NAME)
+            state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
+            save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "avavla": "AVAPolicy"})
+            (tmp / STATS_NAME).write_text(json.dumps(self.normalizer.to_stats(), indent=2) + "\n")
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, **overrides) -> AVAPolicy:
+        """Load a folder written by save_pretrained; overrides replace config fields (e.g. device="cuda")."""
+        directory = Path(directory)
+        for name in (CONFIG_NAME, WEIGHTS_NAME):
+            if not (directory / name).is_file():
+                raise ValueError(f"{directory}: missing {name}; expected a folder written by AVAPolicy.save_pretrained")
+        config = AVAConfig.load(directory / CONFIG_NAME).with_overrides(overrides)
+        policy = cls(config)
+        state = load_file(str(directory / WEIGHTS_NAME))
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise ValueError(f"{directory / WEIGHTS_NAME} does not match the config: missing {missing[:5]}, "
+                             f"unexpected {unexpected[:5]}")
+        policy.to(config.device)
+        return policy

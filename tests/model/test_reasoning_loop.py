@@ -1,0 +1,94 @@
+"""The exit rule and dynamic batching, checked analytically and against per-sample runs."""
+
+import pytest
+import torch
+
+from avavla.config import AVAConfig
+from avavla.model.exit_gate import exit_now
+from avavla.policy import AVAPolicy
+from avavla.policy.inputs import check_observation
+from avavla.utils.fake import fake_obs
+
+B = 6
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return AVAPolicy(AVAConfig.preset("tiny", max_steps=8)).eval()
+
+
+@pytest.fixture(scope="module")
+def obs(policy):
+    return check_observation(fake_obs(policy.config, B, seed=3), policy.config)
+
+
+def run(policy, obs, **kw):
+    policy.reset()
+    with torch.inference_mode():
+        ctx = policy._context(obs, carried=True)
+        return ctx, policy.model.reason(ctx, **{"tau": policy.tau, "min_steps": 1, "max_steps": 8, **kw})
+
+
+def test_exit_now_rule():
+    s = torch.tensor([0.2, 0.6, 0.9])
+    assert exit_now(s, 0, 0.55, 2, 5).tolist() == [False, False, False]  # below min_steps
+    assert exit_now(s, 1, 0.55, 2, 5).tolist() == [False, True, True]
+    assert exit_now(s, 4, 0.55, 2, 5).tolist() == [True, True, True]  # at max_steps
+
+
+def test_tau_zero_exits_at_min_and_above_one_runs_to_max(policy, obs):
+    _, r = run(policy, obs, tau=0.0, min_steps=3)
+    assert r.steps.tolist() == [3] * B
+    _, r = run(policy, obs, tau=1.01)
+    assert r.steps.tolist() == [8] * B
+    assert not torch.isnan(r.exit_scores).any()
+
+
+def test_per_sample_counts_follow_the_gate(policy, obs):
+    _, full = run(policy, obs, tau=1.01)  # every score of every iteration
+    tau = full.exit_scores.median().item()  # a threshold that splits the samples' scores
+    _, r = run(policy, obs, tau=tau, min_steps=2)
+    for i in range(B):
+        above = [k for k in range(8) if k + 1 >= 2 and full.exit_scores[i, k] > tau]
+        assert r.steps[i].item() == (above[0] + 1 if above else 8)
+        assert torch.isnan(r.exit_scores[i, r.steps[i]:]).all()
+
+
+def test_dynamic_batching_equals_each_sample_alone(policy, obs):
+    exit_at = torch.tensor([1, 5, 2, 8, 3, 1])
+    ctx, r = run(policy, obs, exit_at=exit_at)
+    assert r.steps.tolist() == exit_at.tolist()
+    with torch.inference_mode():
+        a = policy.model.act(r.z, ctx).mean
+    for i in range(B):
+        single = {"images": [img[i:i + 1] for img in obs["images"]], "state": obs["state"][i:i + 1],
+                  "tasks": obs["tasks"][i:i + 1]}
+        ctx_i, r_i = run(policy, single, exit_at=exit_at[i:i + 1])
+        with torch.inference_mode():
+            a_i = policy.model.act(r_i.z, ctx_i).mean
+        assert torch.allclose(r.z[i], r_i.z[0], atol=1e-6, rtol=0)
+        assert torch.allclose(a[i], a_i[0], atol=1e-6, rtol=0)
+
+
+def test_synchronous_gives_the_same_results(policy, obs):
+    exit_at = torch.tensor([4, 1, 2, 8, 3, 6])
+    _, dyn = run(policy, obs, exit_at=exit_at)
+    _, syn = run(policy, obs, exit_at=exit_at, dynamic=False)
+    assert dyn.steps.tolist() == syn.steps.tolist()
+    assert torch.allclose(dyn.z, syn.z, atol=1e-6, rtol=0)
+    assert torch.allclose(dyn.exit_scores.nan_to_num(-1), syn.exit_scores.nan_to_num(-1), atol=1e-6)
+
+
+def test_on_exit_reports_each_sample_once_at_its_depth(policy, obs):
+    exit_at = torch.tensor([2, 2, 7, 1, 5, 3])
+    seen = {}
+
+    def on_exit(rows, z, ctx):
+        for row in rows.tolist():
+            assert row not in seen
+            seen[row] = z.shape[0]
+        assert ctx.obs.tokens.shape[0] == z.shape[0]
+
+    run(policy, obs, exit_at=exit_at, on_exit=on_exit)
+    assert sorted(seen) == list(range(B))
