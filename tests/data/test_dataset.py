@@ -97,3 +97,14 @@ def test_labels_optional(synthetic_root):
     sample = DemoDataset(synthetic_root, labels=False)[0]
     assert not any(k.startswith("label.") for k in sample)
     assert "observation.state" in sample and "next.done" in sample
+
+
+def test_decoded_image_cache(synthetic_root, tmp_path):
+    plain = DemoDataset(synthetic_root)
+    cold = DemoDataset(synthetic_root, cache_dir=tmp_path / "cache")
+    assert len(list((tmp_path / "cache").glob("*.npy"))) == 1
+    warm = DemoDataset(synthetic_root, cache_dir=tmp_path / "cache", episodes=[2, 3])
+    assert isinstance(cold.arrays["observation.images.corner2"], np.memmap)
+    np.testing.assert_array_equal(cold.arrays["observation.images.corner2"], plain.arrays["observation.images.corner2"])
+    sl = plain.episode_slice(2)
+    np.testing.assert_array_equal(warm[0]["observation.images.corner2"].numpy(), plain.arrays["observation.images.corner2"][sl.start])

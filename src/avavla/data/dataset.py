@@ -8,11 +8,13 @@ feature), so a sample is a handful of numpy slices: measured ~30k samples/s sing
 
 from __future__ import annotations
 
+import hashlib
+import os
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import pyarrow.compute as pc
+import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
@@ -55,11 +57,13 @@ class DemoDataset(torch.utils.data.Dataset):
         state_dim: int | None = None,
         action_dim: int | None = None,
         labels: bool = True,
+        cache_dir: str | Path | None = None,
     ):
         if chunk_size < 1:
             raise ValueError(f"chunk_size={chunk_size} must be >= 1")
         self.meta = layout.load_meta(root)
         self.chunk_size = chunk_size
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
         self.cameras = self._check_cameras(cameras, image_size)
         layout.check_feature(self.meta, STATE_KEY, ("float32", "float64"), None if state_dim is None else [state_dim])
         layout.check_feature(self.meta, ACTION_KEY, ("float32", "float64"), None if action_dim is None else [action_dim])
@@ -104,9 +108,11 @@ class DemoDataset(torch.utils.data.Dataset):
         rows = np.isin(self.meta.episodes["episode_index"], self.episodes)
         files = sorted(set(zip(self.meta.episodes["data/chunk_index"][rows], self.meta.episodes["data/file_index"][rows])))
         parts = [self._load_file(int(c), int(f)) for c, f in files]
-        arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        order = np.argsort(arrays["index"], kind="stable")
-        arrays = {k: v[order] for k, v in arrays.items()}
+        # One part in index order (the common case) stays as read: cached images remain memory-mapped.
+        arrays = parts[0] if len(parts) == 1 else {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        if np.any(np.diff(arrays["index"]) < 0):
+            order = np.argsort(arrays["index"], kind="stable")
+            arrays = {k: v[order] for k, v in arrays.items()}
         for cam in self.cameras:
             if self.meta.features[image_key(cam)]["dtype"] == "video":
                 arrays[image_key(cam)] = self._load_video(cam, arrays)
@@ -115,14 +121,32 @@ class DemoDataset(torch.utils.data.Dataset):
     def _load_file(self, chunk: int, file: int) -> dict[str, np.ndarray]:
         path = layout.require_file(self.meta.data_file(chunk, file), "frames listed in meta/episodes")
         stored = [image_key(c) for c in self.cameras if self.meta.features[image_key(c)]["dtype"] == "image"]
-        wanted = self.keys + stored
         names = pq.read_schema(path).names
-        for key in wanted:
+        for key in self.keys + stored:
             if key not in names:
                 raise layout.dataset_error(path, key, "no such column", f"a column for every feature in info.json ({key!r})")
-        table = pq.read_table(path, columns=wanted)
-        table = table.filter(pc.is_in(table.column("episode_index"), value_set=_pa_int64(self.episodes)))
-        return {k: from_arrow(table.column(k), self.meta.features[k], k) for k in wanted}
+        table = pq.read_table(path, columns=self.keys)
+        mask = np.isin(table.column("episode_index").to_numpy(), self.episodes)
+        table = table.filter(pa.array(mask))
+        out = {k: from_arrow(table.column(k), self.meta.features[k], k) for k in self.keys}
+        for key in stored:
+            out[key] = self._load_images(path, key, mask)
+        return out
+
+    def _load_images(self, path: Path, key: str, mask: np.ndarray) -> np.ndarray:
+        """Decoded PNG frames of one column; with a cache, decoded once per file and memory-mapped after."""
+        feature = self.meta.features[key]
+        if self.cache_dir is None:
+            return from_arrow(pq.read_table(path, columns=[key]).column(key).filter(pa.array(mask)), feature, key)
+        cached = decoded_cache_path(self.cache_dir, path, key)
+        if not cached.is_file():
+            frames = from_arrow(pq.read_table(path, columns=[key]).column(key), feature, key)
+            cached.parent.mkdir(parents=True, exist_ok=True)
+            tmp = cached.with_name(f"{cached.stem}.partial-{os.getpid()}.npy")
+            np.save(tmp, frames)
+            os.replace(tmp, cached)
+        frames = np.load(cached, mmap_mode="r")
+        return frames if mask.all() else frames[mask]
 
     def _load_video(self, cam: str, arrays: dict[str, np.ndarray]) -> np.ndarray:
         key = image_key(cam)
@@ -161,7 +185,7 @@ class DemoDataset(torch.utils.data.Dataset):
         start, end = self.start[i], self.end[i]
         steps = np.arange(i, i + self.chunk_size)
         actions = self.arrays[ACTION_KEY]
-        sample = {image_key(c): torch.from_numpy(self.arrays[image_key(c)][i]) for c in self.cameras}
+        sample = {image_key(c): torch.tensor(self.arrays[image_key(c)][i]) for c in self.cameras}  # copy: may be a read-only memmap
         for key in self.keys:
             value = self.arrays[key][i]
             sample[key] = value if isinstance(value, str) else torch.as_tensor(value)
@@ -181,10 +205,11 @@ class DemoDataset(torch.utils.data.Dataset):
         return slice(int(pos[0]), int(pos[-1]) + 1)
 
 
-def _pa_int64(values: np.ndarray):
-    import pyarrow as pa
-
-    return pa.array(values.astype(np.int64))
+def decoded_cache_path(cache_dir: Path, data_file: Path, key: str) -> Path:
+    """Cache file of one decoded image column, keyed by the data file's path, size and mtime."""
+    st = data_file.stat()
+    ident = f"{data_file.resolve()}|{st.st_size}|{st.st_mtime_ns}|{key}"
+    return cache_dir / f"{hashlib.sha1(ident.encode()).hexdigest()[:16]}-{key}.npy"
 
 
 def split_episodes(root: str | Path, val_fraction: float = 0.1, seed: int = 0) -> tuple[list[int], list[int]]:
