@@ -1,0 +1,108 @@
+"""Collection orchestration: atomic output, resume after a kill, restart on changed settings, failures.
+
+The simulator is replaced by synthetic episodes here; tests/data/test_collect_sim.py runs the real one.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from avavla.data import collect as collect_mod
+from avavla.data import load_meta
+from avavla.data.collect import CollectConfig, collect
+from avavla.data.features import metaworld_features
+from avavla.data.synthetic import synthetic_episode
+from avavla.data.writer import atomic_write_text, write_shard
+
+
+class FakeExpert:
+    """Stands in for `run_slot`: writes a synthetic shard, optionally dies after `die_after` calls."""
+
+    def __init__(self, die_after: int | None = None, fail: set | None = None):
+        self.calls, self.die_after, self.fail = [], die_after, fail or set()
+
+    def __call__(self, slot, cfg, work):
+        if self.die_after is not None and len(self.calls) >= self.die_after:
+            raise KeyboardInterrupt  # what a Ctrl-C or a dying pool looks like to collect()
+        self.calls.append((slot.task, slot.index))
+        if (slot.task, slot.index) in self.fail:
+            atomic_write_text(slot.stem(work).with_suffix(".failed.json"), json.dumps({"failed_seeds": [1, 2, 3]}))
+            return {"task": slot.task, "kept": False, "failed": 3, "frames": 30, "seconds": 0.0}
+        ep = synthetic_episode(slot.task, 6 + slot.index, image_size=cfg.image_size, seed=slot.index)
+        ep.meta.update(attempts=1, failed_seeds="[]")
+        write_shard(slot.stem(work), ep, metaworld_features(cfg.cameras, cfg.image_size))
+        return {"task": slot.task, "kept": True, "failed": 0, "frames": ep.length, "seconds": 0.0}
+
+
+def _cfg(tmp_path, **kw):
+    return CollectConfig(**{"suite": "reach,push", "episodes_per_task": 3, "out": str(tmp_path / "ds"),
+                            "workers": 0, "image_size": 16, **kw})
+
+
+def test_kill_leaves_no_dataset_and_rerun_resumes(tmp_path, monkeypatch):
+    cfg = _cfg(tmp_path)
+    monkeypatch.setattr(collect_mod, "run_slot", FakeExpert(die_after=4))
+    with pytest.raises(KeyboardInterrupt):
+        collect(cfg)
+    out, work = tmp_path / "ds", tmp_path / "ds.partial"
+    assert not out.exists()
+    assert len(list(work.glob("shards/*/*.json"))) == 4
+    # debris of a worker killed mid-write and of a finalize killed before its rename
+    (work / "shards/push-v3/ep-0001.parquet.partial").write_bytes(b"half")
+    (work / "shards/push-v3/ep-0002.parquet").write_bytes(b"orphan without marker")
+    (tmp_path / "ds.tmp-deadbeef").mkdir()
+
+    rerun = FakeExpert()
+    monkeypatch.setattr(collect_mod, "run_slot", rerun)
+    collect(cfg)
+    assert rerun.calls == [("push-v3", 1), ("push-v3", 2)]
+    meta = load_meta(out)
+    assert meta.info["total_episodes"] == 6
+    assert list(meta.episodes["task_name"]) == ["reach-v3"] * 3 + ["push-v3"] * 3
+    assert not work.exists() and not (tmp_path / "ds.tmp-deadbeef").exists()
+
+    again = FakeExpert()
+    monkeypatch.setattr(collect_mod, "run_slot", again)
+    collect(cfg)  # complete: nothing to do
+    assert again.calls == []
+
+
+def test_changed_settings_restart_cleanly(tmp_path, monkeypatch):
+    monkeypatch.setattr(collect_mod, "run_slot", FakeExpert(die_after=2))
+    with pytest.raises(KeyboardInterrupt):
+        collect(_cfg(tmp_path))
+    fresh = FakeExpert()
+    monkeypatch.setattr(collect_mod, "run_slot", fresh)
+    collect(_cfg(tmp_path, seed=7))
+    assert len(fresh.calls) == 6
+    assert load_meta(tmp_path / "ds").info["collection"]["config"]["seed"] == 7
+
+
+def test_failed_slots_dropped_and_counted(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(collect_mod, "run_slot", FakeExpert(fail={("reach-v3", 1)}))
+    collect(_cfg(tmp_path))
+    info = load_meta(tmp_path / "ds").info
+    assert info["total_episodes"] == 5
+    assert info["collection"]["failed_attempts"] == {"reach-v3": 3, "push-v3": 0}
+    assert info["collection"]["missing_episodes"] == {"reach-v3": 1}
+    assert "failed expert attempts dropped: 3" in capsys.readouterr().out
+
+
+def test_bad_settings_rejected(tmp_path):
+    with pytest.raises(ValueError, match="did you mean"):
+        _cfg(tmp_path, suite="mt11")
+    with pytest.raises(ValueError, match="camera"):
+        _cfg(tmp_path, cameras=("corner9",))
+    with pytest.raises(ValueError, match="episodes_per_task=500 x max_attempts=3"):
+        _cfg(tmp_path, episodes_per_task=500)
+
+
+def test_collection_seeds_below_eval_range():
+    from avavla.data.expert import collection_seed
+    from avavla.envs import is_eval_seed
+
+    seeds = {collection_seed(s, e, a, 3) for s in range(12) for e in range(50) for a in range(3)}
+    assert not any(is_eval_seed(x) for x in seeds)
+    assert len({collection_seed(0, e, a, 3) for e in range(50) for a in range(3)}) == 150  # distinct in a run
