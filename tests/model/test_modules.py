@@ -22,7 +22,7 @@ def tiny():
 def context(policy, batch_size=B):
     obs = check_observation(fake_obs(policy.config, batch_size, with_action=True), policy.config)
     obs["observation.prev_action"] = torch.zeros(batch_size, policy.config.action_dim)
-    return policy._context(obs, carried=False)
+    return policy.encode(obs, carried=False)
 
 
 def test_module_shapes(tiny):

@@ -26,7 +26,7 @@ def obs(policy):
 def run(policy, obs, **kw):
     policy.reset()
     with torch.inference_mode():
-        ctx = policy._context(obs, carried=True)
+        ctx = policy.encode(obs, carried=True)
         return ctx, policy.model.reason(ctx, **{"tau": policy.tau, "min_steps": 1, "max_steps": 8, **kw})
 
 

@@ -100,7 +100,7 @@ def test_sampled_rollout_is_reproducible_with_a_generator(policy):
     obs["observation.prev_action"] = torch.zeros(2, 4)
     zs = []
     for _ in range(2):
-        ctx = policy._context(obs, carried=False)
+        ctx = policy.encode(obs, carried=False)
         _, steps = policy.model.unroll(ctx, 3, "sample", generator=torch.Generator().manual_seed(5))
         zs.append(steps[-1].z)
     assert torch.equal(zs[0], zs[1])

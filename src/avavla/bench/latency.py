@@ -69,7 +69,7 @@ def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, tr
 
     validated = check_observation(obs, cfg, batched=False)
     fns = {"direct": run(1), "fixed_3": run(3), "fixed_5": run(5), "fixed_10": run(10), "adaptive": run(None),
-           "encoder": lambda: policy._context(validated, carried=True)}
+           "encoder": lambda: policy.encode(validated, carried=True)}
     with torch.inference_mode():
         times = _interleaved(fns, n, warmup)
     rows = {k: _summary(v) for k, v in times.items()}
@@ -115,7 +115,7 @@ def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int 
                 policy.model.act(z, ctx)
                 done_at[rows] = time.perf_counter()
 
-            ctx = policy._context(obs, carried=True)
+            ctx = policy.encode(obs, carried=True)
             t_enc = time.perf_counter()
             result = policy.model.reason(ctx, 2.0, 1, 10, dynamic=dynamic, exit_at=exit_at,
                                          on_exit=on_exit if dynamic else None)

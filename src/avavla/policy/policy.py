@@ -87,7 +87,12 @@ class AVAPolicy(nn.Module):
             parts.append(self.normalizer.action(x) if part == "action" else x)
         return torch.cat(parts, dim=-1) if parts else None
 
-    def _context(self, obs: dict, carried: bool) -> ReasoningContext:
+    def encode(self, obs: dict, carried: bool) -> ReasoningContext:
+        """psi on a validated observation (inputs.check_observation) -> the reasoning context.
+
+        carried=True (inference) fills missing history keys from the previous call; training
+        batches must carry them (carried=False).
+        """
         dev = self.device
         images = [img.to(dev, non_blocking=True) for img in obs["images"]]
         state = self.normalizer.state(obs["state"].to(dev)).to(self.model.init[0].weight.dtype)
@@ -109,7 +114,7 @@ class AVAPolicy(nn.Module):
         is_pad = batch.get("action_is_pad")
         is_pad = torch.zeros(target.shape[:2], dtype=torch.bool) if is_pad is None else torch.as_tensor(is_pad)
         with self._autocast():
-            ctx = self._context(obs, carried=False)
+            ctx = self.encode(obs, carried=False)
             z0, steps = self.model.unroll(ctx, n_steps or self.config.train_steps, u_mode)
             latents = [s.z for s in steps] if self.config.deep_supervision else [steps[-1].z]
             per_depth = torch.stack([self.model.action_head.loss(self.model.act(z, ctx), target, is_pad.to(self.device))
@@ -142,7 +147,7 @@ class AVAPolicy(nn.Module):
         sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
         t0 = time.perf_counter()
         with self._autocast():
-            ctx = self._context(obs, carried=True)
+            ctx = self.encode(obs, carried=True)
             sync()
             t1 = time.perf_counter()
             result = self.model.reason(ctx, self.tau, self.min_steps, self.max_steps, dynamic=dynamic, exit_at=exit_at)

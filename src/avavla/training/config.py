@@ -1,0 +1,222 @@
+"""Typed configuration of the four training stages (paper appendix, Training Procedure).
+
+Presets: `small` (default: a 2-core CPU, minutes per stage), `paper` (the appendix's PPO table
+and step counts), `tiny` (tests). `--set stage.field=value` overrides any field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from avavla.config import AVAConfig
+from avavla.utils.names import lookup, unknown_name_error
+
+STAGES = ("bc", "warmup", "ppo", "calibrate")
+
+
+@dataclass
+class DataConfig:
+    root: str = "data/demo"  # dataset folder written by `avavla collect`
+    val_fraction: float = 0.1  # episodes held out (calibration labels, validation loss)
+    num_workers: int = 0  # DataLoader workers (the loader decodes images once, in memory)
+
+
+@dataclass
+class SupervisedConfig:
+    """Stage 1 (BC) and Stage 2 (latent warmup) share this shape."""
+
+    steps: int = 1500  # optimiser steps
+    batch_size: int = 64  # per rank
+    lr: float = 3e-4  # peak learning rate (AdamW)
+    weight_decay: float = 1e-4
+    lr_warmup_steps: int = 100  # linear warm-up (capped at steps), then cosine decay to lr * min_lr_ratio
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0  # global grad-norm clip
+    smoothness: float = 0.0  # lambda2 on ||z_{k+1} - z_k||^2 (Stage 2: 0.1)
+    u_mode: str = "zero"  # update actions: "zero" (Stage 1), "sample" or "mean" (Stage 2)
+    log_every: int = 25
+    ckpt_every: int = 250  # steps between resumable checkpoints
+
+    def __post_init__(self):
+        if self.u_mode not in ("zero", "sample", "mean"):
+            lookup("u_mode", self.u_mode, dict.fromkeys(("zero", "sample", "mean")))
+        if self.steps < 0 or self.batch_size < 1:
+            raise ValueError(f"need steps >= 0 and batch_size >= 1, got steps={self.steps}, batch_size={self.batch_size}")
+
+
+@dataclass
+class PPOConfig:
+    """Stage 3: joint PPO on task reward with entropy and smoothness terms (paper Table: PPO)."""
+
+    iterations: int = 20  # rollout + update rounds
+    n_envs: int = 4  # Meta-World envs per rank
+    rollout_steps: int = 64  # control steps per env per iteration
+    reasoning_steps: int = 4  # fixed K during rollouts (the gate is not used in Stage 3)
+    lr_policy: float = 3e-5
+    lr_critic: float = 1e-4
+    clip: float = 0.2
+    gamma: float = 0.99  # across control steps; 1 within one step's reasoning iterations
+    gae_lambda: float = 0.95
+    entropy_coef: float = 0.01  # lambda1: the per-iteration reward is -lambda1 * H(pi_phi)
+    smoothness_coef: float = 0.1  # lambda2: the per-iteration reward is -lambda2 * ||dz||^2
+    minibatch_size: int = 64  # decision sequences (control steps) per minibatch
+    epochs: int = 4
+    grad_clip: float = 1.0
+    value_coef: float = 0.5
+    shaped_reward: bool = False  # add the simulator's shaped reward (scaled) to the success reward
+    shaped_scale: float = 0.01
+    success_reward: float = 1.0
+    bc_coef: float = 0.0  # optional BC term on demonstrations against collapse
+    max_episode_steps: int = 200  # env step limit during rollouts
+    log_every: int = 1
+    ckpt_every: int = 5
+
+
+@dataclass
+class CalibrateConfig:
+    """Stage 4: exit-gate calibration (lookahead labels, BCE, tau sweep, risk-controlled tau)."""
+
+    lookahead: int = 3  # k: iterations of look-ahead that define "no further improvement"
+    delta: float = 0.05  # a state is positive when going on improves quality by less than this
+    quality: str = "action_error"  # "action_error" against demonstrations, or "value" (critic)
+    steps: int = 300  # BCE optimiser steps
+    batch_size: int = 64
+    lr: float = 1e-3
+    taus: tuple[float, ...] = (0.3, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 0.9)  # sweep grid
+    risk_epsilon: float = 0.1  # tolerated ||a_exit - a_full|| (normalised action units)
+    risk_delta: float = 0.1  # tolerated probability of exceeding epsilon
+    risk_confidence: float = 0.05  # LTT error level of the binomial bound
+    max_batches: int = 20  # batches of held-out data used for labels / the sweep
+    log_every: int = 25
+
+
+@dataclass
+class EvalConfig:
+    episodes_per_task: int = 10
+    n_envs: int = 2
+    max_steps: int = 500
+
+
+@dataclass
+class TrainConfig:
+    model: AVAConfig = field(default_factory=AVAConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    bc: SupervisedConfig = field(default_factory=SupervisedConfig)
+    warmup: SupervisedConfig = field(default_factory=lambda: SupervisedConfig(
+        steps=500, lr=1e-4, smoothness=0.1, u_mode="sample", lr_warmup_steps=50))
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    suite: str = "mt10"  # tasks for PPO rollouts and evaluation (a suite or a task name)
+    out_dir: str = "runs/default"  # one folder per stage below it, plus log.jsonl
+    seed: int = 0
+    preset: str = "small"
+
+    # --- presets and overrides
+    @classmethod
+    def preset_config(cls, name: str = "small") -> TrainConfig:
+        return lookup("training preset", name, TRAIN_PRESETS)()
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainConfig:
+        cfg = cls()
+        return cfg.override({k: v for k, v in _flatten(data).items()})
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> TrainConfig:
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def override(self, values: dict[str, object]) -> TrainConfig:
+        """Replace dotted fields ("bc.steps": 100, "model.latent_dim": 64); returns a validated copy."""
+        data = self.to_dict()
+        for key, value in values.items():
+            node, *path = key.split(".")
+            target = data
+            known = _flatten(self.to_dict())
+            if key not in known:
+                raise unknown_name_error("config field", key, known)
+            for part in [node, *path][:-1]:
+                target = target[part]
+            target[key.split(".")[-1]] = _coerce(value, known[key], key)
+        return _build(data)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _coerce(value, current, key: str):
+    """`--set` values arrive as strings: parse them as JSON, keep strings that are not JSON."""
+    if isinstance(value, str) and not isinstance(current, str):
+        try:
+            value = json.loads(value)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--set {key}={value!r}: expected a value like {json.dumps(current)}") from e
+    if isinstance(current, (list, tuple)) and isinstance(value, (list, tuple)):
+        return list(value)
+    if current is not None and value is not None and type(current) is float and isinstance(value, int):
+        return float(value)
+    if current is not None and value is not None and type(value) is not type(current) and not (
+            isinstance(current, (list, tuple))):
+        raise ValueError(f"{key}={value!r} has type {type(value).__name__}; expected {type(current).__name__} "
+                         f"like {current!r}")
+    return value
+
+
+def _build(data: dict) -> TrainConfig:
+    sections = {"model": AVAConfig, "data": DataConfig, "bc": SupervisedConfig, "warmup": SupervisedConfig,
+                "ppo": PPOConfig, "calibrate": CalibrateConfig, "eval": EvalConfig}
+    kwargs = {k: (cls(**data[k]) if k != "calibrate" else cls(**{**data[k], "taus": tuple(data[k]["taus"])}))
+              for k, cls in sections.items()}
+    return TrainConfig(**kwargs, **{k: v for k, v in data.items() if k not in sections})
+
+
+def _small() -> TrainConfig:
+    return TrainConfig()
+
+
+def _paper() -> TrainConfig:
+    """The appendix: BC 100K steps at batch 64, warmup 50K, PPO table, 8 reasoning steps."""
+    return TrainConfig(
+        model=AVAConfig.preset("paper"),
+        bc=SupervisedConfig(steps=100_000, batch_size=64, lr=1e-4, lr_warmup_steps=2000, ckpt_every=5000),
+        warmup=SupervisedConfig(steps=50_000, batch_size=64, lr=1e-4, smoothness=0.1, u_mode="sample",
+                                lr_warmup_steps=1000, ckpt_every=5000),
+        ppo=PPOConfig(iterations=2400, n_envs=8, rollout_steps=64, minibatch_size=64, epochs=4, lr_policy=3e-5,
+                      lr_critic=1e-4, clip=0.2, gae_lambda=0.95, entropy_coef=0.01, smoothness_coef=0.1,
+                      grad_clip=1.0, max_episode_steps=500),
+        preset="paper",
+    )
+
+
+def _tiny() -> TrainConfig:
+    return TrainConfig(
+        model=AVAConfig.preset("tiny", image_size=64, cnn_channels=(8, 16, 16)),
+        bc=SupervisedConfig(steps=6, batch_size=8, lr_warmup_steps=2, log_every=2, ckpt_every=3),
+        warmup=SupervisedConfig(steps=4, batch_size=8, lr_warmup_steps=1, smoothness=0.1, u_mode="sample",
+                                log_every=2, ckpt_every=2),
+        ppo=PPOConfig(iterations=2, n_envs=2, rollout_steps=8, reasoning_steps=2, minibatch_size=4, epochs=2,
+                      max_episode_steps=20, ckpt_every=1),
+        calibrate=CalibrateConfig(steps=10, batch_size=8, max_batches=2, log_every=5),
+        eval=EvalConfig(episodes_per_task=1, n_envs=1, max_steps=20),
+        suite="reach-v3",
+        preset="tiny",
+    )
+
+
+TRAIN_PRESETS = {"small": _small, "paper": _paper, "tiny": _tiny}

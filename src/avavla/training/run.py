@@ -1,0 +1,208 @@
+"""What every training stage shares: distributed setup, logging, resumable checkpoints, progress.
+
+A stage writes to `<out_dir>/<stage>/`: the policy (config.json, model.safetensors, stats.json)
+plus `trainer_state.pt` (optimisers, schedulers, step, RNG states) and `trainer_state.json`
+(step, done). Every write goes through a temporary folder that is renamed into place, so a kill
+at any instant leaves the previous complete checkpoint. `<out_dir>/log.jsonl` has one line per
+logged step: {"stage", "step", "time", metrics...}, easy to plot with pandas or jq.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from avavla.policy import AVAPolicy
+from avavla.utils.io import atomic_dir
+
+STATE_PT, STATE_JSON = "trainer_state.pt", "trainer_state.json"
+
+
+# ---------------------------------------------------------------------------- distributed
+@dataclass
+class Dist:
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: str) -> Dist:
+    """torchrun sets RANK / WORLD_SIZE / LOCAL_RANK; gloo on CPU, nccl on CUDA."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    d = Dist(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+    if device.startswith("cuda"):
+        torch.cuda.set_device(d.local_rank)
+    return d
+
+
+def rank_device(device: str, d: Dist) -> str:
+    return f"cuda:{d.local_rank}" if device == "cuda" and d.enabled else device
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def rng_state() -> dict:
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ---------------------------------------------------------------------------- logging
+class JsonlLogger:
+    """Appends metrics to log.jsonl (rank 0 only); TensorBoard / wandb mirror it when asked for."""
+
+    def __init__(self, path: Path, enabled: bool, tensorboard: bool = False, wandb_project: str | None = None):
+        self.path, self.enabled = path, enabled
+        self.tb = self.wandb = None
+        if enabled and tensorboard:
+            from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
+
+            self.tb = SummaryWriter(str(path.parent / "tensorboard"))
+        if enabled and wandb_project:
+            import wandb
+
+            self.wandb = wandb.init(project=wandb_project, dir=str(path.parent))
+
+    def log(self, stage: str, step: int, metrics: dict) -> None:
+        if not self.enabled:
+            return
+        row = {"stage": stage, "step": step, "time": time.time(), **metrics}
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+        for k, v in metrics.items():
+            if isinstance(v, (int, float)):
+                if self.tb is not None:
+                    self.tb.add_scalar(f"{stage}/{k}", v, step)
+        if self.wandb is not None:
+            self.wandb.log({f"{stage}/{k}": v for k, v in metrics.items()}, step=step)
+
+
+# ---------------------------------------------------------------------------- the stage context
+@dataclass
+class StageRun:
+    """Handed to each stage: where to write, how to log, checkpoint and resume, who am I."""
+
+    stage: str
+    root: Path  # the run's out_dir
+    logger: JsonlLogger
+    dist: Dist = field(default_factory=Dist)
+    device: str = "cpu"
+    seed: int = 0
+    show_progress: bool = True
+
+    @property
+    def dir(self) -> Path:
+        return self.root / self.stage
+
+    @property
+    def is_main(self) -> bool:
+        return self.dist.is_main
+
+    def log(self, step: int, metrics: dict) -> None:
+        self.logger.log(self.stage, step, metrics)
+
+    def progress(self, total: int, initial: int = 0):
+        return tqdm(total=total, initial=initial, desc=self.stage, disable=not (self.is_main and self.show_progress),
+                    dynamic_ncols=True)
+
+    def wrap(self, module: torch.nn.Module) -> torch.nn.Module:
+        """DistributedDataParallel when running under torchrun, the module itself otherwise."""
+        if not self.dist.enabled:
+            return module
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        ids = [self.dist.local_rank] if self.device.startswith("cuda") else None
+        return DDP(module, device_ids=ids, find_unused_parameters=True)
+
+    def barrier(self) -> None:
+        if self.dist.enabled:
+            dist.barrier()
+
+    # --- checkpoints
+    def save(self, policy: AVAPolicy, step: int, done: bool, objects: dict | None = None,
+             metrics: dict | None = None) -> None:
+        """Atomically write policy + trainer state (rank 0; all ranks wait for it)."""
+        if self.is_main:
+            with atomic_dir(self.dir) as tmp:
+                policy.save_pretrained(tmp / "policy")
+                torch.save({"step": step, "rng": rng_state(),
+                            "objects": {k: v.state_dict() for k, v in (objects or {}).items()}}, tmp / STATE_PT)
+                (tmp / STATE_JSON).write_text(json.dumps({"stage": self.stage, "step": step, "done": done,
+                                                          "metrics": metrics or {}}, indent=2) + "\n")
+        self.barrier()
+
+    def status(self) -> dict | None:
+        """{"step", "done", ...} of this stage's checkpoint, or None if there is none."""
+        path = self.dir / STATE_JSON
+        return json.loads(path.read_text()) if path.exists() else None
+
+    def load_policy(self, **overrides) -> AVAPolicy:
+        return AVAPolicy.from_pretrained(self.dir / "policy", device=self.device, **overrides)
+
+    def resume(self, objects: dict) -> int:
+        """Restore optimisers / schedulers / RNG from this stage's checkpoint; the step to continue from."""
+        state = torch.load(self.dir / STATE_PT, map_location="cpu", weights_only=False)
+        for k, obj in objects.items():
+            obj.load_state_dict(state["objects"][k])
+        set_rng_state(state["rng"])
+        return int(state["step"])
+
+
+def clip_and_step(optimizer: torch.optim.Optimizer, params, max_norm: float,
+                  scheduler: torch.optim.lr_scheduler.LRScheduler | None = None) -> float:
+    """One optimiser step after backward: global grad-norm clip, step, schedule, zero. Returns the norm."""
+    norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+    optimizer.step()
+    if scheduler is not None:
+        scheduler.step()
+    optimizer.zero_grad(set_to_none=True)
+    return float(norm)
+
+
+@contextlib.contextmanager
+def frozen(*modules: torch.nn.Module):
+    """requires_grad False for the duration (Stage 2 freezes the action head)."""
+    saved = [(p, p.requires_grad) for m in modules for p in m.parameters()]
+    for p, _ in saved:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, flag in saved:
+            p.requires_grad_(flag)
