@@ -1,0 +1,211 @@
+"""Robustness perturbations (the paper's LIBERO+ dimensions) as gymnasium wrappers.
+
+Each wrapper takes a `severity` in [0, MAX_SEVERITY] (0 changes nothing; magnitudes grow
+linearly) and a `seed`. Random draws are made once per episode at reset, from an RNG keyed
+by (perturbation seed, episode seed), so an evaluation episode sees the same perturbation
+every time it is rerun. Model edits are applied to nominal values captured from the live
+model, so they never accumulate across episodes, and are redone when `set_task` swaps the model.
+"""
+
+from __future__ import annotations
+
+import operator
+from collections import deque
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from avavla.utils.names import lookup
+
+MAX_SEVERITY = 5
+
+
+@dataclass(frozen=True)
+class PerturbationSpec:
+    """One perturbation to apply: registry name, strength and its own seed."""
+
+    name: str  # key of PERTURBATIONS
+    severity: float = 1.0  # 0 = off, MAX_SEVERITY = strongest
+    seed: int = 0  # seeds the per-episode draws together with the episode seed
+
+    @classmethod
+    def parse(cls, text: str) -> PerturbationSpec:
+        """'lighting=2' or 'lighting=2:7' (severity 2, seed 7) or just 'lighting' (severity 1)."""
+        name, _, rest = text.partition("=")
+        severity, _, seed = rest.partition(":")
+        try:
+            return cls(name.strip(), float(severity or 1.0), int(seed or 0))
+        except ValueError:
+            raise ValueError(f"perturbation must look like 'name=severity[:seed]', got {text!r}") from None
+
+
+class Perturbation(gym.Wrapper):
+    """Base: validates severity, owns the per-episode RNG, calls `_perturb` before each reset."""
+
+    def __init__(self, env: gym.Env, severity: float = 1.0, seed: int = 0):
+        super().__init__(env)
+        if not isinstance(severity, (int, float)) or not 0 <= severity <= MAX_SEVERITY:
+            raise ValueError(f"{type(self).__name__} severity must be in [0, {MAX_SEVERITY}], got {severity!r}")
+        self.severity = float(severity)
+        self.perturb_seed = int(seed)
+        self._rng = np.random.default_rng(self.perturb_seed)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is not None:
+            self._rng = np.random.default_rng([self.perturb_seed, int(seed)])
+        if self.severity > 0:
+            self._perturb(self._rng)
+        return self.env.reset(seed=seed, options=options)
+
+    def _perturb(self, rng: np.random.Generator) -> None:
+        """Change the world for the next episode (default: nothing; step-level wrappers override step)."""
+
+
+class ModelPerturbation(Perturbation):
+    """Edits arrays of the live MjModel relative to nominal values captured on first sight."""
+
+    fields: tuple[str, ...] = ()  # attribute paths on MjModel, e.g. "vis.headlight.diffuse"
+
+    def _perturb(self, rng: np.random.Generator) -> None:
+        model = self.env.get_wrapper_attr("model")
+        if getattr(self, "_model", None) is not model:
+            self._model = model
+            self._nominal = {f: operator.attrgetter(f)(model).copy() for f in self.fields}
+        arrays = {f: operator.attrgetter(f)(model) for f in self.fields}  # live views
+        for f, arr in arrays.items():
+            arr[...] = self._nominal[f]
+        self._edit(model, arrays, rng)
+
+    def _edit(self, model, arrays: dict[str, np.ndarray], rng: np.random.Generator) -> None:
+        raise NotImplementedError
+
+
+# --- visual --------------------------------------------------------------------------------
+class LightingPerturbation(ModelPerturbation):
+    """Brightness x exp(+-0.25*severity) and a colour tint of +-6%*severity on every light."""
+
+    fields = ("light_diffuse", "light_ambient", "vis.headlight.diffuse", "vis.headlight.ambient")
+
+    def _edit(self, model, arrays, rng):
+        gain = np.exp(rng.uniform(-1, 1) * 0.25 * self.severity)
+        tint = 1 + rng.uniform(-1, 1, 3) * 0.06 * self.severity  # (3,) rgb
+        for arr in arrays.values():
+            arr[...] = np.clip(arr * gain * tint, 0.0, 1.0)
+
+
+class TexturePerturbation(ModelPerturbation):
+    """Recolours every material (textures are multiplied by it) and untextured geom: +-15%*severity per channel."""
+
+    fields = ("mat_rgba", "geom_rgba")
+
+    def _edit(self, model, arrays, rng):
+        for arr in arrays.values():
+            jitter = 1 + rng.uniform(-1, 1, (arr.shape[0], 3)) * 0.15 * self.severity  # (n, 3)
+            arr[:, :3] = np.clip(arr[:, :3] * jitter, 0.0, 1.0)
+
+
+class CameraPosePerturbation(ModelPerturbation):
+    """Moves every camera by up to 2 cm*severity and turns it by up to 2 degrees*severity."""
+
+    fields = ("cam_pos", "cam_quat")
+
+    def _edit(self, model, arrays, rng):
+        import mujoco
+
+        n = model.ncam
+        arrays["cam_pos"][...] += rng.uniform(-1, 1, (n, 3)) * 0.02 * self.severity
+        for i in range(n):
+            axis = rng.normal(size=3)
+            turn = np.zeros(4)
+            mujoco.mju_axisAngle2Quat(turn, axis / np.linalg.norm(axis), np.deg2rad(2.0 * self.severity))
+            out = np.zeros(4)
+            mujoco.mju_mulQuat(out, arrays["cam_quat"][i].copy(), turn)
+            arrays["cam_quat"][i] = out
+
+
+# --- physical ------------------------------------------------------------------------------
+def object_bodies(model) -> np.ndarray:
+    """Ids of movable scene objects: bodies with mass outside the robot, table and world trees."""
+    fixed_roots = {0, model.body_rootid[model.body("hand").id], model.body_rootid[model.body("tablelink").id]}
+    return np.array(
+        [b for b in range(model.nbody) if model.body_rootid[b] not in fixed_roots and model.body_mass[b] > 0],
+        dtype=int,
+    )
+
+
+class ObjectMassPerturbation(ModelPerturbation):
+    """Scales object masses (and inertias) log-uniformly within [1/(1+0.5s), 1+0.5s]."""
+
+    fields = ("body_mass", "body_inertia")
+
+    def _edit(self, model, arrays, rng):
+        ids = object_bodies(model)
+        scale = np.exp(rng.uniform(-1, 1, len(ids)) * np.log1p(0.5 * self.severity))  # (n_obj,)
+        arrays["body_mass"][ids] *= scale
+        arrays["body_inertia"][ids] *= scale[:, None]
+
+
+class JointFrictionPerturbation(ModelPerturbation):
+    """Adds dry friction of 0.05*severity (x U[0.5, 1.5]) to every hinge and slide joint."""
+
+    fields = ("dof_frictionloss",)
+
+    def _edit(self, model, arrays, rng):
+        import mujoco
+
+        hinge_slide = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
+        dofs = np.array([model.jnt_dofadr[j] for j in range(model.njnt) if model.jnt_type[j] in hinge_slide])
+        arrays["dof_frictionloss"][dofs] += 0.05 * self.severity * rng.uniform(0.5, 1.5, len(dofs))
+
+
+# --- action and observation ------------------------------------------------------------------
+class ActionNoisePerturbation(Perturbation):
+    """Adds N(0, (0.05*severity)^2) to each action component, clipped back to [-1, 1]."""
+
+    def step(self, action):
+        from avavla.envs.metaworld_env import validate_action
+
+        action = validate_action(action)
+        if self.severity > 0:
+            action = np.clip(action + self._rng.normal(0, 0.05 * self.severity, action.shape), -1.0, 1.0)
+        self.last_action = action  # what the simulator received
+        return self.env.step(action)
+
+
+class ObservationDelayPerturbation(Perturbation):
+    """Returns the observation from round(severity) steps ago (the reset frame until enough exist)."""
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = super().reset(seed=seed, options=options)
+        self._frames = deque([obs] * (round(self.severity) + 1), maxlen=round(self.severity) + 1)
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._frames.append(obs)
+        return self._frames[0], reward, terminated, truncated, info
+
+
+PERTURBATIONS: dict[str, type[Perturbation]] = {
+    "lighting": LightingPerturbation,
+    "texture": TexturePerturbation,
+    "camera_pose": CameraPosePerturbation,
+    "object_mass": ObjectMassPerturbation,
+    "joint_friction": JointFrictionPerturbation,
+    "action_noise": ActionNoisePerturbation,
+    "observation_delay": ObservationDelayPerturbation,
+}
+
+
+def make_perturbation(env: gym.Env, spec: PerturbationSpec | str) -> Perturbation:
+    """Wrap `env` in the perturbation `spec` names (a spec or a 'name=severity[:seed]' string)."""
+    if isinstance(spec, str):
+        spec = PerturbationSpec.parse(spec)
+    return lookup("perturbation", spec.name, PERTURBATIONS)(env, spec.severity, spec.seed)
+
+
+def apply_perturbations(env: gym.Env, specs) -> gym.Env:
+    for spec in specs:
+        env = make_perturbation(env, spec)
+    return env
