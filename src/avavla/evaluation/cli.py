@@ -1,0 +1,61 @@
+"""`avavla eval`: success rates of a policy on a Meta-World suite, written to OUT/eval_info.json."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+
+from avavla.evaluation.policies import BUILTIN_POLICIES
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="avavla eval", description=__doc__)
+    p.add_argument("--policy", required=True, help="checkpoint folder, or a baseline: 'expert', 'random'")
+    p.add_argument("--suite", default="mt10", help="mt10, mt50, easy, medium, hard, very_hard, or task names (comma-separated)")
+    p.add_argument("--episodes-per-task", type=int, default=10)
+    p.add_argument("--out", required=True, help="folder for eval_info.json and videos")
+    p.add_argument("--seed", type=int, default=0, help="evaluation run seed (episode seeds start at 10_000)")
+    p.add_argument("--n-envs", type=int, default=2, help="parallel env worker processes")
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--n-videos", type=int, default=0, help="episodes to save as mp4 (breadth-first over tasks)")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--cameras", default="corner2", help="comma-separated camera names")
+    p.add_argument("--perturb", action="append", default=[], metavar="NAME=SEVERITY[:SEED]",
+                   help="perturbation to apply, repeatable (lighting, texture, camera_pose, object_mass, "
+                        "joint_friction, action_noise, observation_delay)")
+    p.add_argument("--sync", action="store_true", help="run envs in-process (SyncVectorEnv)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def load_policy(name: str):
+    """A built-in baseline by name, else `AVAPolicy.from_pretrained(name)` on a checkpoint folder."""
+    if name in BUILTIN_POLICIES:
+        return BUILTIN_POLICIES[name]()
+    from avavla.policy import AVAPolicy  # lazy: torch and the model load only for checkpoints
+
+    return AVAPolicy.from_pretrained(name)
+
+
+def cli_main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    from avavla.envs import EnvConfig
+    from avavla.envs.perturbations import PerturbationSpec
+    from avavla.evaluation.evaluate import evaluate
+
+    policy = load_policy(args.policy)
+    env_cfg = EnvConfig(
+        image_size=args.image_size,
+        cameras=tuple(c for c in args.cameras.split(",") if c),
+        perturbations=tuple(PerturbationSpec.parse(p) for p in args.perturb),
+        # A checkpoint may pin what it was trained on (cameras, image size, instructions).
+        **getattr(policy, "env_overrides", {}),
+    )
+    info = evaluate(policy, args.suite, args.episodes_per_task, seed=args.seed, n_envs=args.n_envs,
+                    max_steps=args.max_steps, n_videos=args.n_videos, out_dir=args.out, env_cfg=env_cfg,
+                    async_=not args.sync, progress=not args.no_progress)
+    print(json.dumps({"per_group": info["per_group"], "overall": info["overall"]}, indent=2))
+    print(f"wrote {args.out}/eval_info.json\nreproduce: avavla eval {shlex.join(argv)}", file=sys.stderr)
+    return 0

@@ -1,0 +1,116 @@
+"""Baseline policies and the adapter that runs any policy in the evaluation loop.
+
+Policy contract (what `evaluate` calls): `reset()` at the start of each batch of episodes,
+then per step either `select_action(obs) -> (N, 4)` or `infer(obs) -> {"actions": (N, 4) or
+(N, chunk, 4)}`, with `obs` a dict of numpy arrays batched over envs:
+  "observation.images.<cam>"  (N, H, W, 3) uint8
+  "observation.state"         (N, 4) float32
+  "task"                      list[str] of instructions
+Policies that set `needs_privileged = True` also get "privileged.full_state" (N, 39) float64
+and "privileged.task_name" list[str] (baselines only: a learned policy never sees these).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import deque
+
+import numpy as np
+
+ACTION_DIM = 4
+
+
+class RandomPolicy:
+    """Uniform actions in [-1, 1]^4: the floor every learned policy must beat."""
+
+    needs_privileged = False
+
+    def __init__(self, seed: int = 0):
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        pass
+
+    def select_action(self, obs: dict) -> np.ndarray:
+        n = len(obs["observation.state"])
+        return self._rng.uniform(-1.0, 1.0, (n, ACTION_DIM)).astype(np.float32)  # (N, 4)
+
+
+class ExpertPolicy:
+    """Meta-World's scripted experts (`metaworld.policies`), reading the privileged 39-d state."""
+
+    needs_privileged = True
+
+    def __init__(self) -> None:
+        self._experts: dict = {}
+
+    def reset(self) -> None:
+        pass  # the scripted experts are stateless
+
+    def _expert(self, task: str):
+        if task not in self._experts:
+            from metaworld.policies import ENV_POLICY_MAP
+
+            self._experts[task] = ENV_POLICY_MAP[task]()
+        return self._experts[task]
+
+    def select_action(self, obs: dict) -> np.ndarray:
+        states, tasks = obs["privileged.full_state"], obs["privileged.task_name"]
+        with warnings.catch_warnings():
+            # The experts' gains overshoot on purpose ("Constant(s) may be too high"); we clip.
+            warnings.simplefilter("ignore", UserWarning)
+            actions = [self._expert(t).get_action(s) for t, s in zip(tasks, states)]
+        return np.clip(np.asarray(actions, dtype=np.float32), -1.0, 1.0)  # (N, 4)
+
+
+BUILTIN_POLICIES = {"expert": ExpertPolicy, "random": RandomPolicy}
+
+
+def _to_numpy(x) -> np.ndarray:
+    if hasattr(x, "detach"):  # torch tensor, without importing torch here
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float32)
+
+
+class PolicyRunner:
+    """Calls a policy through whichever half of the contract it implements.
+
+    Chunks from `infer` are executed open-loop, one action per step, then re-queried: the
+    same receding horizon as LeRobot's `select_action` queue, shared by the lockstep batch.
+    """
+
+    def __init__(self, policy):
+        if not hasattr(policy, "reset") or not (hasattr(policy, "select_action") or hasattr(policy, "infer")):
+            raise ValueError(
+                f"policy {type(policy).__name__} must define reset() and select_action(obs) or infer(obs)"
+            )
+        self.policy = policy
+        self.needs_privileged = bool(getattr(policy, "needs_privileged", False))
+        self._queue: deque = deque()
+
+    def reset(self) -> None:
+        self.policy.reset()
+        self._queue.clear()
+
+    def act(self, obs: dict, n_envs: int) -> np.ndarray:
+        """(N, 4) float32 actions for the batch `obs`."""
+        if hasattr(self.policy, "select_action"):
+            actions = _to_numpy(self.policy.select_action(obs))
+        else:
+            if not self._queue:
+                chunk = _to_numpy(self.policy.infer(obs)["actions"])
+                chunk = chunk[:, None] if chunk.ndim == 2 else chunk  # (N, chunk, 4)
+                self._check(chunk[:, 0], n_envs)
+                self._queue.extend(chunk.transpose(1, 0, 2))  # chunk x (N, 4)
+            actions = self._queue.popleft()
+        return self._check(actions, n_envs)
+
+    def _check(self, actions: np.ndarray, n_envs: int) -> np.ndarray:
+        if actions.shape != (n_envs, ACTION_DIM):
+            raise ValueError(
+                f"policy {type(self.policy).__name__} returned actions of shape {actions.shape}; "
+                f"expected ({n_envs}, {ACTION_DIM}) (or (N, chunk, 4) from infer)"
+            )
+        if not np.all(np.isfinite(actions)):
+            raise ValueError(f"policy {type(self.policy).__name__} returned non-finite actions: {actions.tolist()}")
+        return actions
