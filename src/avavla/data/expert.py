@@ -38,10 +38,12 @@ def expert_target(expert, full_state: np.ndarray) -> np.ndarray:
     """The position the expert steers the hand to this step (its current sub-goal).
 
     48 of the 50 experts compute it in `_desired_pos`; reach-v3 steers to the goal and
-    drawer-open-v3 inlines its targets, so both fall back to the goal position.
+    drawer-open-v3 inlines its targets, so both fall back to the goal position. handle-pull-v3
+    returns a bare z in one branch, which `move` broadcasts: (z, z, z) is what it steers to.
     """
     if hasattr(expert, "_desired_pos"):
-        return np.asarray(expert._desired_pos(expert._parse_obs(full_state)), np.float64)
+        target = np.asarray(expert._desired_pos(expert._parse_obs(full_state)), np.float64)
+        return np.broadcast_to(target, (3,)).copy()
     return np.asarray(full_state[36:39], np.float64)
 
 

@@ -4,16 +4,21 @@
 if/elif chains on hand/object distances that differ per task, so we use one task-agnostic rule on
 the trajectory instead, made monotone over the episode (demonstrations only move forward):
 
-    reach  until the hand first comes within CONTACT_RADIUS of the object
+    reach  until the hand first comes close to the object: within CONTACT_SLACK of the episode's
+           closest approach, and within CONTACT_CAP at all
     grasp  from contact until the object has moved MOVE_THRESHOLD from where it was at contact
     move   while the object travels
     place  once the object is within SETTLE_RADIUS of where the (successful) episode leaves it
 
-Contact is measured from the object position in the 39-d state, a site on the object (the door
-handle, the drawer handle, the puck). Measured on mt10 experts: closest hand-object distance
-0.016-0.064 m (door-open 0.062), so 0.07 m catches contact in all of them; reach-v3 never touches
-its object and stays in `reach`, which is what the expert does there. "grasp" therefore means
-"in contact" for push/press tasks, whose gripper closes into a fist from the start.
+Why relative to the closest approach: the object position in the 39-d state is a site on the
+object (door handle, dial, puck) whose distance to the hand at contact varies by task, measured
+0.005-0.11 m over the 50 experts (seed 1). Displacement is measured from the contact frame, not
+frame 0, because several objects (windows, dial, faucet, drawer) read a different position in
+the reset observation than one step later. reach-v3 / reach-wall-v3 never come within 0.15 m of
+their object and stay in `reach`, which is what those experts do; door-close-v3 pushes the door
+far from its handle site and mostly stays in `reach` too. "grasp" means "in contact" for
+push/press tasks, whose gripper closes into a fist from the start. Labels use the whole episode
+(closest approach, final position): they are hindsight labels for supervision and probes.
 
 `label.gripper_closed` is the physical finger opening (state[3], 1.0 = open) below 0.8: it reads
 ~0.4 closed on a puck and ~0.26 closed on nothing; the commanded grab effort is in action[3].
@@ -27,7 +32,8 @@ import numpy as np
 
 from avavla.data.features import PHASES
 
-CONTACT_RADIUS = 0.07  # m, hand-object distance that counts as touching
+CONTACT_CAP = 0.15  # m, a hand never closer than this to the object never touches it
+CONTACT_SLACK = 0.02  # m, margin over the episode's closest hand-object approach that counts as contact
 MOVE_THRESHOLD = 0.02  # m, object displacement since contact that counts as moving it
 SETTLE_RADIUS = 0.02  # m, distance to the final object position that counts as placed
 GRIPPER_CLOSED_BELOW = 0.8  # finger opening (1.0 open) under which the gripper is closed
@@ -64,7 +70,8 @@ def _first(mask: np.ndarray, default: int) -> int:
 def expert_phases(hand: np.ndarray, obj: np.ndarray) -> np.ndarray:
     """Phase id per frame (T,) int64 from hand (T,3) and object (T,3) positions; see module doc."""
     T = len(hand)
-    contact = _first(np.linalg.norm(hand - obj, axis=1) < CONTACT_RADIUS, T)
+    dist = np.linalg.norm(hand - obj, axis=1)
+    contact = _first(dist < min(CONTACT_CAP, dist.min() + CONTACT_SLACK), T)
     phases = np.zeros(T, np.int64)
     if contact == T:
         return phases
