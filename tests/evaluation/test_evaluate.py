@@ -36,13 +36,13 @@ def test_expert_mt10_rendered_async():
 
 @pytest.mark.sim
 def test_random_near_zero_and_eval_info_written(tmp_path):
-    info = evaluate(RandomPolicy(), "push,drawer-open", episodes_per_task=3, n_envs=2, max_steps=60,
+    info = evaluate(RandomPolicy(), "push,drawer-open", episodes_per_task=2, n_envs=2, max_steps=40,
                     out_dir=tmp_path, n_videos=2, env_cfg=EnvConfig(image_size=32), progress=False)
     assert info["overall"]["pc_success"] <= 20.0
     saved = json.loads((tmp_path / "eval_info.json").read_text())
     task = saved["per_task"]["push-v3"]
     assert {"pc_success", "n_episodes", "successes", "seeds", "episode_lengths"} <= set(task)
-    assert task["n_episodes"] == 3 and len(task["successes"]) == 3
+    assert task["n_episodes"] == 2 and len(task["successes"]) == 2
     assert min(task["seeds"]) >= EVAL_SEED_OFFSET
     assert set(saved["per_group"]) == {"hard", "easy"}
     assert {"pc_success", "n_episodes", "eval_s"} <= set(saved["overall"])

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shlex
 import time
@@ -78,12 +79,15 @@ def cli_main(argv: list[str]) -> int:
         "task": cfg.task, "cameras": list(cfg.cameras), "image_size": list(cfg.image_size), "steps": args.steps,
         "physics_only_steps_per_s": physics, "single_frames_per_s": single,
         f"vector_{args.workers}_frames_per_s": vector, "workers": args.workers, "speedup": vector / single,
-        "machine": {"cpus": _cpus(), "python": platform.python_version()},
+        # Shared machines are noisy: the load average says how much else was running.
+        "machine": {"cpus": _cpus(), "python": platform.python_version(), "loadavg_1min": os.getloadavg()[0],
+                    "lp_num_threads": os.environ.get("LP_NUM_THREADS")},
         "command": "avavla bench envs " + shlex.join(argv),
     }
     print(f"physics only          {physics:8.1f} steps/s")
     print(f"1 env, in-process     {single:8.1f} frames/s  ({','.join(cfg.cameras)} at {args.image_size}px)")
     print(f"{args.workers} workers (spawn)     {vector:8.1f} frames/s  = {vector / single:.2f}x")
+    print(f"load average {result['machine']['loadavg_1min']:.2f} on {result['machine']['cpus']} cpus")
     print(f"reproduce: {result['command']}")
     if args.json:
         with open(args.json, "w") as f:
@@ -92,6 +96,4 @@ def cli_main(argv: list[str]) -> int:
 
 
 def _cpus() -> int:
-    import os
-
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1

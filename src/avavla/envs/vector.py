@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import os
 import warnings
 from collections.abc import Callable, Sequence
 
@@ -27,6 +28,13 @@ def _configs(tasks_or_cfgs, n_envs: int | None) -> list[EnvConfig]:
     return list(itertools.islice(itertools.cycle(cfgs), n_envs))  # repeat the list to fill n_envs
 
 
+def _spawned_env(cfg: EnvConfig, env_fn: Callable[[EnvConfig], gym.Env], lp_threads: int) -> gym.Env:
+    # llvmpipe starts one raster thread per core in every process; N workers on N cores would
+    # run N*N threads. Read when the first GL context is made, so setting it here is in time.
+    os.environ.setdefault("LP_NUM_THREADS", str(lp_threads))
+    return env_fn(cfg)
+
+
 def make_vector_env(
     tasks_or_cfgs: str | EnvConfig | Sequence[str | EnvConfig],
     n_envs: int | None = None,
@@ -40,10 +48,13 @@ def make_vector_env(
     processes cannot start, falls back to in-process `SyncVectorEnv` with a warning.
     `env_fn(cfg)` builds each env; for async envs it must be a module-level (picklable) function.
     """
-    fns = [functools.partial(env_fn, cfg) for cfg in _configs(tasks_or_cfgs, n_envs)]
-    if async_ and len(fns) > 1:
+    cfgs = _configs(tasks_or_cfgs, n_envs)
+    if async_ and len(cfgs) > 1:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        lp_threads = max(1, cores // len(cfgs))
+        fns = [functools.partial(_spawned_env, cfg, env_fn, lp_threads) for cfg in cfgs]
         try:
             return gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=autoreset_mode)
         except (OSError, RuntimeError, EOFError) as err:
             warnings.warn(f"AsyncVectorEnv failed ({err!r}); falling back to SyncVectorEnv", stacklevel=2)
-    return gym.vector.SyncVectorEnv(fns, autoreset_mode=autoreset_mode)
+    return gym.vector.SyncVectorEnv([functools.partial(env_fn, cfg) for cfg in cfgs], autoreset_mode=autoreset_mode)
