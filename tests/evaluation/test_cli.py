@@ -15,3 +15,18 @@ def test_eval_cli_smoke(tmp_path, capsys):
     assert info["per_task"]["reach-v3"]["n_episodes"] == 2
     assert info["config"]["env"]["perturbations"]
     assert "reproduce: avavla eval" in capsys.readouterr().err
+
+
+def test_env_follows_checkpoint_unless_flags_say_otherwise():
+    from types import SimpleNamespace
+
+    from avavla.evaluation.cli import build_parser, env_overrides, load_policy
+
+    policy = SimpleNamespace(config=SimpleNamespace(image_size=96, cameras=["gripperPOV"]))
+    args = build_parser().parse_args(["--policy", "x", "--out", "y"])
+    assert env_overrides(policy, args) == {"image_size": 96, "cameras": ("gripperPOV",)}
+    args = build_parser().parse_args(["--policy", "x", "--out", "y", "--image-size", "32", "--cameras", "corner,corner2"])
+    assert env_overrides(policy, args) == {"image_size": 32, "cameras": ("corner", "corner2")}
+    assert env_overrides(object(), build_parser().parse_args(["--policy", "x", "--out", "y"])) == {
+        "image_size": 64, "cameras": ("corner2",)}
+    assert type(load_policy("expert")).__name__ == "ExpertPolicy"

@@ -20,8 +20,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-envs", type=int, default=2, help="parallel env worker processes")
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--n-videos", type=int, default=0, help="episodes to save as mp4 (breadth-first over tasks)")
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--cameras", default="corner2", help="comma-separated camera names")
+    p.add_argument("--image-size", type=int, help="default: the checkpoint's, else 64")
+    p.add_argument("--cameras", help="comma-separated camera names; default: the checkpoint's, else corner2")
     p.add_argument("--perturb", action="append", default=[], metavar="NAME=SEVERITY[:SEED]",
                    help="perturbation to apply, repeatable (lighting, texture, camera_pose, object_mass, "
                         "joint_friction, action_noise, observation_delay)")
@@ -39,6 +39,17 @@ def load_policy(name: str):
     return AVAPolicy.from_pretrained(name)
 
 
+def env_overrides(policy, args: argparse.Namespace) -> dict:
+    """EnvConfig fields: explicit flags, else what the policy was trained on (`policy.config`), else defaults."""
+    config = getattr(policy, "config", None)
+    out = {"image_size": getattr(config, "image_size", 64), "cameras": tuple(getattr(config, "cameras", ("corner2",)))}
+    if args.image_size is not None:
+        out["image_size"] = args.image_size
+    if args.cameras is not None:
+        out["cameras"] = tuple(c for c in args.cameras.split(",") if c)
+    return out
+
+
 def cli_main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     from avavla.envs import EnvConfig
@@ -46,13 +57,8 @@ def cli_main(argv: list[str]) -> int:
     from avavla.evaluation.evaluate import evaluate
 
     policy = load_policy(args.policy)
-    env_cfg = EnvConfig(
-        image_size=args.image_size,
-        cameras=tuple(c for c in args.cameras.split(",") if c),
-        perturbations=tuple(PerturbationSpec.parse(p) for p in args.perturb),
-        # A checkpoint may pin what it was trained on (cameras, image size, instructions).
-        **getattr(policy, "env_overrides", {}),
-    )
+    env_cfg = EnvConfig(perturbations=tuple(PerturbationSpec.parse(p) for p in args.perturb),
+                        **env_overrides(policy, args))
     info = evaluate(policy, args.suite, args.episodes_per_task, seed=args.seed, n_envs=args.n_envs,
                     max_steps=args.max_steps, n_videos=args.n_videos, out_dir=args.out, env_cfg=env_cfg,
                     async_=not args.sync, progress=not args.no_progress)
