@@ -97,3 +97,13 @@ def test_registry_and_bad_input():
     with pytest.raises(ValueError, match="name=severity"):
         PerturbationSpec.parse("lighting=strong")
     assert PerturbationSpec.parse("texture=2.5:7") == PerturbationSpec("texture", 2.5, 7)
+
+
+def test_model_perturbation_follows_set_task():
+    env = make_env(EnvConfig(task="reach", cameras=(), perturbations=("object_mass=3",)))
+    env.reset(seed=0)
+    env.unwrapped.set_task("drawer-open")
+    env.reset(seed=0)
+    fresh = MetaWorldEnv(EnvConfig(task="drawer-open", cameras=()))
+    ids = object_bodies(fresh.model)
+    assert not np.array_equal(env.unwrapped.model.body_mass[ids], fresh.model.body_mass[ids])
