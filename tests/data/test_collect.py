@@ -106,3 +106,10 @@ def test_collection_seeds_below_eval_range():
     seeds = {collection_seed(s, e, a, 3) for s in range(12) for e in range(50) for a in range(3)}
     assert not any(is_eval_seed(x) for x in seeds)
     assert len({collection_seed(0, e, a, 3) for e in range(50) for a in range(3)}) == 150  # distinct in a run
+
+
+def test_command_line_flags(tmp_path):
+    cfg = collect_mod.parse_args(["--suite", "reach", "--out", str(tmp_path / "x"), "--cameras", "corner2,topview",
+                                  "--episodes-per-task", "2", "--workers", "0", "--image-size", "32", "--seed", "3"])
+    assert cfg.tasks == ["reach-v3"] and cfg.cameras == ("corner2", "topview")
+    assert (cfg.episodes_per_task, cfg.workers, cfg.image_size, cfg.seed) == (2, 0, 32, 3)

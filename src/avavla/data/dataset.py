@@ -1,9 +1,12 @@
 """`DemoDataset`: a torch Dataset of action-chunk samples over a LeRobot v3 folder on a local path.
 
 Everything is decoded into memory at construction (one uint8 array per camera, one array per
-feature), so a sample is a handful of numpy slices: measured ~30k samples/s single-process for
-64x64 images, far above a CPU training step (see `avavla bench loader`). mt10 x 50 episodes at
-64x64 is ~0.5 GB of pixels. DataLoader workers started by fork share these arrays copy-on-write.
+feature), so a sample is a handful of numpy slices. Measured on the shared 2-core machine with
+mt10 x 50 episodes (37,826 frames, 64x64; `avavla bench loader`): PNG decode at init 19 s, or
+3.5 s with `cache_dir` once decoded; DataLoader batch 64 ~5,200 samples/s with num_workers=0
+against ~40 samples/s for an AVAPolicy small training step: training is not data-bound, and on
+2 cores worker processes only add IPC (num_workers=2: ~1,900 samples/s). The pixels take
+~0.5 GB; DataLoader workers started by fork share them copy-on-write, cached ones by mmap.
 """
 
 from __future__ import annotations
