@@ -1,0 +1,182 @@
+"""Stage 4: lookahead labels on hand tables, gate BCE on a separable set, the exit rule of the
+sweep against the inference loop, and run_calibrate end to end on a synthetic dataset."""
+
+import json
+
+import pytest
+import torch
+
+from avavla.config import AVAConfig
+from avavla.data import DemoDataset, load_stats, make_synthetic_dataset, split_episodes
+from avavla.policy import AVAPolicy
+from avavla.training.calibrate import (
+    CALIBRATION_JSON, NEVER_EXIT_TAU, action_error, collect, exit_depths, gate_scores, lookahead_labels,
+    run_calibrate, train_gate,
+)
+from avavla.training.config import CalibrateConfig
+from avavla.training.run import JsonlLogger, StageRun
+
+TINY = AVAConfig.preset("tiny")
+
+
+# ---------------------------------------------------------------------------- fixtures
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors: intra-op threads only contend (measured 14 s vs 0.4 s for 300 gate steps on a busy 2-core box)."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = make_synthetic_dataset(tmp_path_factory.mktemp("calib") / "ds", episodes_per_task=4,
+                                  image_size=TINY.image_size)
+    train, val = split_episodes(root, val_fraction=0.5, seed=0)
+    return root, train, val
+
+
+def loader(root, episodes, batch_size=32):
+    ds = DemoDataset(root, chunk_size=TINY.chunk_size, episodes=episodes)
+    return torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=False)
+
+
+def tiny_policy(root) -> AVAPolicy:
+    torch.manual_seed(0)
+    return AVAPolicy(TINY, stats=load_stats(root))
+
+
+def stage_run(tmp_path) -> StageRun:
+    return StageRun(stage="calibrate", root=tmp_path, logger=JsonlLogger(tmp_path / "log.jsonl", True),
+                    show_progress=False)
+
+
+# ---------------------------------------------------------------------------- labels
+def test_lookahead_labels_on_a_hand_table():
+    q = torch.tensor([[0.0, 0.01, 0.02, 0.10, 0.10, 0.10],  # improves by 0.08-0.10 within 3 steps, then flat
+                      [0.5, 0.4, 0.3, 0.2, 0.1, 0.0],  # only gets worse: always safe to stop
+                      [0.0, 0.04, 0.049, 0.05, 0.2, 0.2]])  # a gain of exactly delta is not "less than"
+    expected = torch.tensor([[False, False, False, True, True, True],
+                             [True] * 6,
+                             [False, False, False, False, True, True]])
+    assert torch.equal(lookahead_labels(q, lookahead=3, delta=0.05), expected)
+
+
+def test_lookahead_of_one_compares_neighbours():
+    q = torch.tensor([[0.0, 0.1, 0.11, 0.3]])
+    assert lookahead_labels(q, lookahead=1, delta=0.05).tolist() == [[False, True, False, True]]
+
+
+def test_action_error_ignores_padded_steps():
+    pred = torch.zeros(2, 3, 4, 2)  # (B, K, H, A)
+    target = torch.ones(2, 4, 2)
+    target[:, 3] = 5.0  # a padded step with a large error must not count
+    is_pad = torch.tensor([[False, False, False, True], [False, False, False, False]])
+    err = action_error(pred, target, is_pad)  # (B, K)
+    assert torch.allclose(err[0], torch.ones(3)) and torch.allclose(err[1], torch.full((3,), 2.0))
+
+
+def test_value_quality_labels_the_critic_values(dataset):
+    root, train, _ = dataset
+    policy, batch = tiny_policy(root), next(iter(loader(root, train, batch_size=8)))
+    by_error = collect(policy, [batch], CalibrateConfig(quality="action_error"))
+    by_value = collect(policy, [batch], CalibrateConfig(quality="value"))
+    assert torch.allclose(by_error.quality, -by_error.error)
+    assert not torch.allclose(by_value.quality, by_error.quality)
+    assert torch.equal(by_value.labels, lookahead_labels(by_value.quality, 3, 0.05))
+    with pytest.raises(ValueError, match="action_error"):
+        collect(policy, [batch], CalibrateConfig(quality="values"))
+
+
+def test_frames_repeated_by_an_endless_loader_count_once(dataset):
+    root, train, _ = dataset
+    policy, batch = tiny_policy(root), next(iter(loader(root, train, batch_size=8)))
+    assert len(collect(policy, [batch, batch, batch], CalibrateConfig()).z) == 8
+
+
+# ---------------------------------------------------------------------------- gate training
+def test_bce_separates_an_imbalanced_linear_label_set():
+    torch.manual_seed(0)
+    gate = AVAPolicy(TINY).model.exit_gate
+    z = torch.randn(256, TINY.max_steps, TINY.latent_dim)  # (N, K, Dz)
+    labels = z[..., 0] - 0.5 * z[..., 1] > 0.8  # about 1 in 4 positive
+    logs = train_gate(gate, z, labels, CalibrateConfig(steps=300, batch_size=32, lr=3e-3))
+    pred = gate_scores(gate, z) > 0.5
+    assert logs["pos_weight"] > 2.0  # balanced: negatives outnumber positives
+    for cls in (True, False):  # each class recognised, not just the majority one
+        assert (pred[labels == cls] == cls).float().mean() > 0.9
+
+
+# ---------------------------------------------------------------------------- the sweep's exit rule
+def test_exit_depths_follow_the_rule():
+    scores = torch.tensor([[0.9, 0.9, 0.9], [0.1, 0.7, 0.9], [0.1, 0.1, 0.1]])
+    assert exit_depths(scores, tau=0.5, min_steps=1).tolist() == [1, 2, 3]
+    assert exit_depths(scores, tau=0.5, min_steps=2).tolist() == [2, 2, 3]
+    assert exit_depths(scores, tau=NEVER_EXIT_TAU, min_steps=1).tolist() == [3, 3, 3]
+
+
+def test_sweep_depths_match_the_inference_loop(dataset):
+    root, train, _ = dataset
+    policy = tiny_policy(root)
+    batch = next(iter(loader(root, train)))
+    scores = gate_scores(policy.model.exit_gate, collect(policy, [batch], CalibrateConfig()).z)
+    flat = scores.flatten().sort().values
+    gaps = flat[1:] - flat[:-1]
+    mid = len(flat) // 4 + int(gaps[len(flat) // 4: 3 * len(flat) // 4].argmax())
+    tau = float(flat[mid] + flat[mid + 1]) / 2  # a tau far from every score: no float ties
+    policy.set_exit(tau=tau)
+    from avavla.policy.inputs import check_observation
+    _, result, _ = policy.reason(check_observation(batch, policy.config, batched=True))
+    assert torch.equal(result.steps, exit_depths(scores, tau, policy.min_steps))
+
+
+# ---------------------------------------------------------------------------- the stage
+@torch.no_grad()
+def inference_risk(policy, batches, epsilon) -> float:
+    """P(||a_exit - a_full||_inf > epsilon) measured through policy.reason, not the sweep's code."""
+    from avavla.policy.inputs import check_observation
+    exceeded, tau = [], policy.tau
+    for batch in batches:
+        obs = check_observation(batch, policy.config, batched=True)
+        chunks = []
+        for t in (tau, NEVER_EXIT_TAU):
+            policy.set_exit(tau=t)
+            ctx, result, _ = policy.reason(obs)
+            chunks.append(policy.model.act(result.z, ctx).mean)
+        policy.set_exit(tau=tau)
+        exceeded.append((chunks[0] - chunks[1]).abs().flatten(1).amax(-1) > epsilon)
+    return torch.cat(exceeded).float().mean().item()
+
+
+def test_run_calibrate_end_to_end(dataset, tmp_path):
+    root, train, val = dataset
+    policy = tiny_policy(root)
+    # delta and epsilon sized to the untrained tiny model, so labels are mixed and early depths risky
+    cfg = CalibrateConfig(delta=2e-4, steps=30, batch_size=16, lr=3e-3, max_batches=4, log_every=10,
+                          risk_epsilon=0.01, risk_delta=0.2, risk_confidence=0.1)
+    run = stage_run(tmp_path)
+    result = run_calibrate(policy, cfg, run, loader(root, train), loader(root, val))
+
+    table = json.loads((run.dir / CALIBRATION_JSON).read_text())
+    assert table["tau"] == result["tau"] and len(table["sweep"]) == len(cfg.taus)
+    assert 0.0 < table["positive_rate"]["train"] < 1.0
+    saved = json.loads((run.dir / "policy" / "config.json").read_text())
+    assert saved["tau"] == result["tau"] == policy.tau
+    assert run.status()["done"]
+    risk = inference_risk(policy, loader(root, val), cfg.risk_epsilon)
+    assert risk <= cfg.risk_delta
+    assert risk == pytest.approx(result["bound"]["empirical_risk"], abs=1e-6)
+    logged = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert {"bce", "accuracy"} <= set(logged[0]) and logged[-1]["tau"] == result["tau"]
+
+
+def test_finished_stage_is_loaded_not_recomputed(dataset, tmp_path):
+    root, train, val = dataset
+    cfg = CalibrateConfig(steps=5, batch_size=16, max_batches=1)
+    first = run_calibrate(tiny_policy(root), cfg, stage_run(tmp_path), loader(root, train), loader(root, val))
+    (tmp_path / "calibrate" / CALIBRATION_JSON).unlink()  # as if killed between save and the copy
+    fresh = tiny_policy(root)
+    again = run_calibrate(fresh, cfg, stage_run(tmp_path), [], [])  # no batches: nothing is recomputed
+    assert again["tau"] == first["tau"] == fresh.tau
+    assert (tmp_path / "calibrate" / CALIBRATION_JSON).exists()
