@@ -97,9 +97,13 @@ def _env_for(task: str, cfg: CollectConfig):
     from avavla.data.expert import make_expert
     from avavla.envs import EnvConfig, make_env
 
-    if "env" not in _WORKER:
+    env_key = (cfg.image_size, cfg.cameras, cfg.max_steps)
+    if _WORKER.get("env_key") != env_key:  # in-process runs may change settings between collect() calls
+        if "env" in _WORKER:
+            _WORKER.pop("env").close()
+        _WORKER.clear()
         env_cfg = EnvConfig(task=task, image_size=cfg.image_size, cameras=cfg.cameras, max_steps=cfg.max_steps)
-        _WORKER["env"] = make_env(env_cfg)
+        _WORKER.update(env=make_env(env_cfg), env_key=env_key)
     env = _WORKER["env"]
     if _WORKER.get("task") != task:
         env.unwrapped.set_task(task)
