@@ -1,0 +1,118 @@
+"""The four stages in order, each resumable: `train(cfg, stages)` is what `avavla train` runs.
+
+A stage starts from the previous stage's checkpoint (`<out_dir>/<previous>/policy`); a stage
+whose checkpoint says done is skipped, one that was killed continues from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from avavla.policy import AVAPolicy
+from avavla.training.config import STAGES, TrainConfig
+from avavla.training.run import JsonlLogger, StageRun, init_distributed, rank_device, seed_everything
+from avavla.utils.names import lookup
+
+
+def resolve_stages(stage: str) -> list[str]:
+    if stage == "all":
+        return list(STAGES)
+    names = stage.split(",")
+    for name in names:
+        lookup("stage", name, dict.fromkeys((*STAGES, "all")))
+    return [s for s in STAGES if s in names]
+
+
+def _dataset_root(cfg: TrainConfig) -> Path:
+    root = Path(cfg.data.root)
+    if not (root / "meta" / "info.json").exists():
+        raise ValueError(f"data.root={str(root)!r} holds no dataset (no meta/info.json); make one with "
+                         f"`avavla collect --suite {cfg.suite} --out {root}`")
+    return root
+
+
+def _datasets(cfg: TrainConfig):
+    from avavla.data import DemoDataset, split_episodes
+
+    root = _dataset_root(cfg)
+    train_eps, val_eps = split_episodes(root, cfg.data.val_fraction, seed=cfg.seed)
+    m = cfg.model
+    kw = dict(chunk_size=m.chunk_size, cameras=list(m.cameras), image_size=m.image_size, state_dim=m.state_dim,
+              action_dim=m.action_dim)
+    return DemoDataset(root, episodes=train_eps, **kw), (DemoDataset(root, episodes=val_eps, **kw) if val_eps else None)
+
+
+def _initial_policy(cfg: TrainConfig, stage: str, out: Path, device: str) -> AVAPolicy:
+    if stage == "bc":
+        from avavla.data import load_stats
+
+        return AVAPolicy(cfg.model.with_overrides({"device": device}), stats=load_stats(_dataset_root(cfg)))
+    previous = STAGES[STAGES.index(stage) - 1]
+    path = out / previous / "policy"
+    if not (path / "model.safetensors").exists():
+        raise ValueError(f"stage {stage!r} starts from the {previous!r} checkpoint, but {path} does not exist; "
+                         f"run `avavla train --stage {previous}` (or --stage all) first")
+    return AVAPolicy.from_pretrained(path, device=device)
+
+
+def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, data) -> dict:
+    if stage in ("bc", "warmup"):
+        from avavla.training.supervised import run_supervised
+
+        return run_supervised(policy, getattr(cfg, stage), run, *data())
+    if stage == "ppo":
+        from avavla.envs import resolve_suite
+        from avavla.training.ppo import run_ppo
+        from avavla.training.supervised import batches
+
+        demos = batches(data()[0], cfg.bc.batch_size, run) if cfg.ppo.bc_coef > 0 else None
+        return run_ppo(policy, cfg.ppo, run, resolve_suite(cfg.suite), demos=demos)
+    from avavla.training.calibrate import run_calibrate
+    from avavla.training.supervised import batches
+
+    train_ds, val_ds = data()
+    if val_ds is None:  # the risk guarantee holds only on data the gate was not trained on
+        raise ValueError(f"calibration needs held-out episodes; data.val_fraction={cfg.data.val_fraction} left none "
+                         f"in {cfg.data.root}")
+    return run_calibrate(policy, cfg.calibrate, run, batches(train_ds, cfg.calibrate.batch_size, run),
+                         batches(val_ds, cfg.calibrate.batch_size, run))
+
+
+def train(cfg: TrainConfig, stages: list[str], resume: bool = False, show_progress: bool = True,
+          tensorboard: bool = False, wandb_project: str | None = None) -> dict:
+    """Run `stages` (in pipeline order) into cfg.out_dir; returns {stage: metrics}."""
+    d = init_distributed(cfg.model.device)
+    device = rank_device(cfg.model.device, d)
+    out = Path(cfg.out_dir)
+    existing = [s for s in stages if (out / s / "trainer_state.json").exists()]
+    if existing and not resume:
+        raise ValueError(f"{out} already has checkpoints for {existing}; pass --resume to continue them "
+                         f"or choose another --out")
+    if d.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        cfg.save(out / "train_config.json")
+    logger = JsonlLogger(out / "log.jsonl", d.is_main, tensorboard, wandb_project)
+    cache: dict = {}
+
+    def data():
+        if "ds" not in cache:
+            cache["ds"] = _datasets(cfg)
+        return cache["ds"]
+
+    results, policy = {}, None
+    for stage in stages:
+        run = StageRun(stage, out, logger, d, device, cfg.seed + 1000 * d.rank, show_progress)
+        status = run.status()
+        if status and status["done"]:
+            policy, results[stage] = run.load_policy(), {"skipped": "done", **status.get("metrics", {})}
+            continue
+        seed_everything(cfg.seed + STAGES.index(stage))  # same init on every rank; DDP also broadcasts
+        if status:
+            policy = run.load_policy()
+        elif policy is None or stage == "bc":
+            policy = _initial_policy(cfg, stage, out, device)
+        results[stage] = _run_stage(stage, policy, cfg, run, data)
+    if d.is_main:
+        (out / "train_summary.json").write_text(json.dumps(results, indent=2, default=str) + "\n")
+    return results

@@ -1,0 +1,121 @@
+"""Stages 1 and 2 (paper appendix, Training Procedure): behaviour cloning and latent warmup.
+
+Stage 1 trains the encoder, latent init, transition and action head on demonstrations with the
+reasoning policy silent (u = 0, "initialized to output zero-mean Gaussian noise"). Stage 2
+freezes the action policy and trains the reasoning policy, transition and init through the
+action loss plus lambda2 * ||z_{k+1} - z_k||^2 (lambda1 = 0), with sampled u.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
+
+from avavla.policy import AVAPolicy
+from avavla.training.config import SupervisedConfig
+from avavla.training.run import StageRun, clip_and_step
+
+# which parts of AVAModel each stage trains
+TRAINABLE = {
+    "bc": ("encoder", "init", "transition", "action_head"),
+    "warmup": ("init", "reasoning_policy", "transition"),
+}
+
+
+def batches(ds: Dataset, batch_size: int, run: StageRun, epoch0: int = 0) -> Iterator[dict]:
+    """Endless shuffled batches; each rank reads its own shard under torchrun."""
+    epoch = epoch0
+    while True:
+        if run.dist.enabled:
+            sampler = DistributedSampler(ds, run.dist.world_size, run.dist.rank, shuffle=True, seed=run.seed)
+            sampler.set_epoch(epoch)
+        else:
+            sampler = RandomSampler(ds, generator=torch.Generator().manual_seed(run.seed + epoch))
+        yield from DataLoader(ds, batch_size=batch_size, sampler=sampler, drop_last=len(ds) >= batch_size)
+        epoch += 1
+
+
+def cosine_schedule(optimizer: torch.optim.Optimizer, cfg: SupervisedConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    warm = min(cfg.lr_warmup_steps, cfg.steps)
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        progress = (step - warm) / max(1, cfg.steps - warm)
+        return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def trainable_parameters(policy: AVAPolicy, stage: str) -> list[torch.nn.Parameter]:
+    """Freeze everything but the stage's parts; returns the parameters left trainable."""
+    keep = TRAINABLE[stage]
+    for name, module in policy.model.named_children():
+        for p in module.parameters():
+            p.requires_grad_(name in keep)
+    # pretrained backbones stay frozen when the config says so
+    return [p for p in policy.parameters() if p.requires_grad]
+
+
+@torch.no_grad()
+def validation_loss(policy: AVAPolicy, ds: Dataset | None, cfg: SupervisedConfig, max_batches: int = 8) -> dict:
+    if ds is None or len(ds) == 0:
+        return {}
+    policy.eval()
+    losses = []
+    for i, batch in enumerate(DataLoader(ds, batch_size=cfg.batch_size)):
+        if i >= max_batches:
+            break
+        losses.append(policy(batch, u_mode="mean" if cfg.u_mode != "zero" else "zero")[1]["final_depth_loss"])
+    policy.train()
+    return {"val/final_depth_loss": sum(losses) / len(losses)}
+
+
+def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, train_ds: Dataset,
+                   val_ds: Dataset | None = None) -> dict:
+    """Train `policy` in place for cfg.steps (resuming a killed run of this stage); returns last metrics."""
+    params = trainable_parameters(policy, run.stage)
+    frozen_pretrained(policy)
+    params = [p for p in params if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    scheduler = cosine_schedule(optimizer, cfg)
+    objects = {"optimizer": optimizer, "scheduler": scheduler}
+    status = run.status()
+    start = run.resume(objects) if status and not status["done"] else 0
+    model = run.wrap(policy.train())
+    data = batches(train_ds, cfg.batch_size, run, epoch0=start)
+    logs: dict = {}
+    with run.progress(cfg.steps, initial=start) as bar:
+        for step in range(start, cfg.steps):
+            loss, logs = model(next(data), u_mode=cfg.u_mode, smoothness_weight=cfg.smoothness)
+            loss.backward()
+            logs["grad_norm"] = clip_and_step(optimizer, params, cfg.grad_clip, scheduler)
+            logs["lr"] = scheduler.get_last_lr()[0]
+            bar.update(1)
+            if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
+                bar.set_postfix(loss=f"{logs['loss']:.4f}")
+                run.log(step + 1, logs)
+            if (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
+                run.save(policy, step + 1, done=False, objects=objects)
+    logs.update(validation_loss(policy, val_ds, cfg))
+    if logs:
+        run.log(cfg.steps, logs)
+    for p in policy.parameters():
+        p.requires_grad_(True)
+    frozen_pretrained(policy)
+    run.save(policy, cfg.steps, done=True, objects=objects, metrics=logs)
+    return logs
+
+
+def frozen_pretrained(policy: AVAPolicy) -> None:
+    """Pretrained towers with freeze_pretrained keep requires_grad False whatever the stage."""
+    if not policy.config.freeze_pretrained:
+        return
+    enc = policy.model.encoder
+    for tower in getattr(enc.vision, "towers", []):
+        tower.model.requires_grad_(False)
+    if hasattr(enc.text, "model"):
+        enc.text.model.requires_grad_(False)

@@ -1,0 +1,116 @@
+"""Stages 1-2 on a synthetic dataset: learning, freezing, checkpoints, kill + resume, the CLI."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+
+from avavla.data import make_synthetic_dataset
+from avavla.policy import AVAPolicy
+from avavla.training.config import TrainConfig
+from avavla.training.pipeline import train
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return make_synthetic_dataset(tmp_path_factory.mktemp("data") / "ds", episodes_per_task=3, image_size=32)
+
+
+def tiny_cfg(dataset, out, **sets) -> TrainConfig:
+    base = {"data.root": str(dataset), "out_dir": str(out), "model.image_size": 32, "model.cnn_channels": [8, 16],
+            "data.val_fraction": 0.2}
+    return TrainConfig.preset_config("tiny").override({**base, **sets})
+
+
+def _fixed_batch_loss(policy, dataset) -> float:
+    from avavla.data import DemoDataset
+
+    ds = DemoDataset(dataset, chunk_size=policy.config.chunk_size)
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=64)))
+    with torch.no_grad():
+        return policy.eval()(batch, u_mode="zero")[1]["final_depth_loss"]
+
+
+def test_bc_lowers_the_loss_and_writes_a_checkpoint(dataset, tmp_path):
+    cfg = tiny_cfg(dataset, tmp_path / "run", **{"bc.steps": 60, "bc.log_every": 10, "bc.lr": 3e-3})
+    torch.manual_seed(0)
+    untrained = _fixed_batch_loss(AVAPolicy(cfg.model, stats=__import__("avavla.data").data.load_stats(dataset)), dataset)
+    train(cfg, ["bc"], show_progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["stage"] == "bc"][:6] == [10, 20, 30, 40, 50, 60]
+    assert {"loss", "action_loss", "smoothness", "grad_norm", "lr"} <= set(rows[0])
+    state = json.loads((tmp_path / "run" / "bc" / "trainer_state.json").read_text())
+    assert state["done"] and state["step"] == 60
+    policy = AVAPolicy.from_pretrained(tmp_path / "run" / "bc" / "policy")
+    assert bool(policy.normalizer.has_stats)  # dataset stats travel inside the checkpoint
+    assert _fixed_batch_loss(policy, dataset) < 0.92 * untrained  # tiny model, 60 steps: a clear but small drop
+
+
+def test_warmup_trains_only_the_latent_path(dataset, tmp_path):
+    cfg = tiny_cfg(dataset, tmp_path / "run")
+    train(cfg, ["bc"], show_progress=False)
+    before = AVAPolicy.from_pretrained(tmp_path / "run" / "bc" / "policy").state_dict()
+    train(cfg, ["warmup"], resume=True, show_progress=False)
+    after = AVAPolicy.from_pretrained(tmp_path / "run" / "warmup" / "policy").state_dict()
+    changed = {k.split(".")[1] for k in before if not torch.equal(before[k], after[k])}
+    assert changed == {"init", "reasoning_policy", "transition"}
+
+
+def test_existing_run_needs_resume(dataset, tmp_path):
+    cfg = tiny_cfg(dataset, tmp_path / "run")
+    train(cfg, ["bc"], show_progress=False)
+    with pytest.raises(ValueError, match="pass --resume"):
+        train(cfg, ["bc"], show_progress=False)
+    out = train(cfg, ["bc"], resume=True, show_progress=False)
+    assert out["bc"]["skipped"] == "done"
+
+
+def test_stage_without_its_predecessor_is_a_clear_error(dataset, tmp_path):
+    with pytest.raises(ValueError, match="run `avavla train --stage bc`"):
+        train(tiny_cfg(dataset, tmp_path / "run"), ["warmup"], show_progress=False)
+
+
+def test_missing_dataset_is_a_clear_error(tmp_path):
+    cfg = TrainConfig.preset_config("tiny").override({"data.root": str(tmp_path / "nope"), "out_dir": str(tmp_path)})
+    with pytest.raises(ValueError, match="avavla collect"):
+        train(cfg, ["bc"], show_progress=False)
+
+
+def _cli(dataset, out, steps, *extra):
+    return [sys.executable, "-m", "avavla.cli", "train", "--preset", "tiny", "--stage", "bc", "--no-progress",
+            "--out", str(out), "--set", f"data.root={dataset}", "--set", "model.image_size=32",
+            "--set", "model.cnn_channels=[8,16]", "--set", f"bc.steps={steps}", "--set", "bc.ckpt_every=20",
+            "--set", "bc.log_every=5", *extra]
+
+
+def test_killed_run_resumes_from_its_last_checkpoint(dataset, tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen(_cli(dataset, out, 100000), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    state = out / "bc" / "trainer_state.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (state.exists() and json.loads(state.read_text())["step"] >= 40):
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    saved = json.loads(state.read_text())
+    assert not saved["done"] and saved["step"] >= 40
+    AVAPolicy.from_pretrained(out / "bc" / "policy")  # the checkpoint on disk is complete
+    target = saved["step"] + 10
+    done = subprocess.run(_cli(dataset, out, target, "--resume"), capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    final = json.loads(state.read_text())
+    assert final["done"] and final["step"] == target
+    steps = [json.loads(line)["step"] for line in (out / "log.jsonl").read_text().splitlines()]
+    assert min(s for s in steps if s > saved["step"]) == saved["step"] + 5  # continued, did not restart
+
+
+def test_cli_rejects_bad_overrides(dataset, tmp_path):
+    res = subprocess.run(_cli(dataset, tmp_path, 2, "--set", "bc.stpes=3"), capture_output=True, text=True)
+    assert res.returncode != 0 and "did you mean 'bc.steps'" in res.stderr
+    res = subprocess.run(_cli(dataset, tmp_path, 2, "--stage", "bcc"), capture_output=True, text=True)
+    assert res.returncode != 0 and "unknown stage 'bcc'" in res.stderr
