@@ -43,6 +43,7 @@ class AVAPolicy(nn.Module):
         self.normalizer.float()  # stats stay float32 whatever the parameter dtype
         self.tau, self.min_steps, self.max_steps = self.config.tau, self.config.min_steps, self.config.max_steps
         self.last_info: dict = {}
+        self.reset_usage()
         self.reset()
 
     @property
@@ -170,7 +171,20 @@ class AVAPolicy(nn.Module):
         self._history = {"observation.prev_action": chunk[:, n_executed - 1].cpu(),
                          "observation.prev_latent": result.z.float().cpu()}
         self.last_info = {"reasoning_steps": result.steps.cpu(), "exit_scores": result.exit_scores.cpu(), "timing": timing}
+        self.usage["control_steps"] += int(result.steps.numel())
+        self.usage["reasoning_iterations"] += int(result.steps.sum())
+        self.usage["infer_ms"] += timing["infer_ms"]
+        self.usage["calls"] += 1
         return chunk
+
+    def usage_summary(self) -> dict:
+        """Mean reasoning iterations per control step and mean inference time since the last reset_usage()."""
+        u = self.usage
+        return {"mean_reasoning_iterations": u["reasoning_iterations"] / max(1, u["control_steps"]),
+                "mean_infer_ms": u["infer_ms"] / max(1, u["calls"]), "control_steps": u["control_steps"]}
+
+    def reset_usage(self) -> None:
+        self.usage = {"control_steps": 0, "reasoning_iterations": 0, "infer_ms": 0.0, "calls": 0}
 
     def predict_action_chunk(self, batch: dict) -> torch.Tensor:
         """(B, chunk_size, action_dim) unnormalised actions for a batched observation."""

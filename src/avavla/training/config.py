@@ -102,7 +102,7 @@ class EvalConfig:
 
 @dataclass
 class TrainConfig:
-    model: AVAConfig = field(default_factory=AVAConfig)
+    model: AVAConfig = field(default_factory=lambda: AVAConfig(action_head="gaussian"))
     data: DataConfig = field(default_factory=DataConfig)
     bc: SupervisedConfig = field(default_factory=SupervisedConfig)
     warmup: SupervisedConfig = field(default_factory=lambda: SupervisedConfig(
@@ -187,13 +187,14 @@ def _build(data: dict) -> TrainConfig:
 
 
 def _small() -> TrainConfig:
-    return TrainConfig()
+    # the Gaussian head: same BC loss as "l1", plus the log-std PPO samples with (Stage 3)
+    return TrainConfig(model=AVAConfig.preset("small", action_head="gaussian"))
 
 
 def _paper() -> TrainConfig:
     """The appendix: BC 100K steps at batch 64, warmup 50K, PPO table, 8 reasoning steps."""
     return TrainConfig(
-        model=AVAConfig.preset("paper"),
+        model=AVAConfig.preset("paper", action_head="gaussian"),
         bc=SupervisedConfig(steps=100_000, batch_size=64, lr=1e-4, lr_warmup_steps=2000, ckpt_every=5000),
         warmup=SupervisedConfig(steps=50_000, batch_size=64, lr=1e-4, smoothness=0.1, u_mode="sample",
                                 lr_warmup_steps=1000, ckpt_every=5000),
@@ -206,7 +207,7 @@ def _paper() -> TrainConfig:
 
 def _tiny() -> TrainConfig:
     return TrainConfig(
-        model=AVAConfig.preset("tiny", image_size=64, cnn_channels=(8, 16, 16)),
+        model=AVAConfig.preset("tiny", image_size=64, cnn_channels=(8, 16, 16), action_head="gaussian"),
         bc=SupervisedConfig(steps=6, batch_size=8, lr_warmup_steps=2, log_every=2, ckpt_every=3),
         warmup=SupervisedConfig(steps=4, batch_size=8, lr_warmup_steps=1, smoothness=0.1, u_mode="sample",
                                 log_every=2, ckpt_every=2),

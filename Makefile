@@ -1,0 +1,42 @@
+# Two commands do all set-up on a fresh machine (Debian/Ubuntu, Python >= 3.11):
+#   make demo   - collect a few Meta-World tasks, train the four stages, evaluate, print the table
+#   make test   - the test suite (CPU, under ~15 minutes on 2 cores)
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+
+export MUJOCO_GL ?= osmesa
+export GALLIUM_DRIVER ?= llvmpipe
+
+.PHONY: demo test test-slow sysdeps bench clean
+
+# OSMesa for off-screen MuJoCo rendering without a GPU (CPU_NOTES: EGL fails here), ffmpeg for videos.
+sysdeps:
+	@if ! ldconfig -p | grep -q libOSMesa; then \
+	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \
+	  $$SUDO apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$SUDO apt-get install -y -qq libosmesa6 libgl1 ffmpeg; \
+	fi
+
+$(STAMP): pyproject.toml | sysdeps
+	test -d $(VENV) || $(PY) -m venv $(VENV)
+	# torch first: 2.13.0 is a CPU wheel; an unpinned torch would pull a multi-GB CUDA build
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e ".[sim,hf,serve,dev]"
+	touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/avavla demo
+
+test: $(STAMP)
+	$(BIN)/pytest -q
+
+test-slow: $(STAMP)
+	$(BIN)/pytest -q -m slow
+
+bench: $(STAMP)
+	$(BIN)/avavla bench latency
+	$(BIN)/avavla bench envs
+
+clean:
+	rm -rf $(VENV) runs reports .pytest_cache

@@ -1,0 +1,152 @@
+"""`avavla demo` (`make demo`): the whole method end to end on a few Meta-World tasks.
+
+Collect expert demonstrations -> Stage 1 BC -> Stage 2 latent warmup -> Stage 3 joint PPO ->
+Stage 4 exit-gate calibration -> evaluate the BC-only policy and the full model on held-out
+seeds -> a short table (success per task, mean reasoning iterations, latency), also written to
+the report folder. Every step resumes: rerunning after a kill continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from avavla.training.config import TrainConfig
+from avavla.utils.io import atomic_write_text
+
+# Stage budgets sized for ~15 minutes on 2 CPU cores (see docs/results.md for the measured times).
+DEMO_SETS = {
+    "bc.steps": 600, "bc.ckpt_every": 200, "warmup.steps": 150, "warmup.ckpt_every": 150,
+    "ppo.iterations": 3, "ppo.n_envs": 2, "ppo.rollout_steps": 32, "ppo.minibatch_size": 16,
+    "ppo.max_episode_steps": 150, "calibrate.steps": 150, "calibrate.max_batches": 8,
+    "data.val_fraction": 0.2,
+}
+TINY_SETS = {  # a smoke run for tests: every stage for a few steps
+    "bc.steps": 4, "warmup.steps": 2, "ppo.iterations": 1, "ppo.n_envs": 1, "ppo.rollout_steps": 4,
+    "ppo.minibatch_size": 2, "ppo.epochs": 1, "ppo.max_episode_steps": 8, "calibrate.steps": 4,
+    "calibrate.max_batches": 2, "data.val_fraction": 0.5,
+}
+
+
+@dataclass
+class DemoConfig:
+    tasks: str = "button-press-topdown-v3,drawer-close-v3,handle-press-v3"  # suite or comma list
+    episodes_per_task: int = 20  # expert demonstrations per task
+    eval_episodes: int = 5  # evaluation episodes per task (held-out seeds)
+    eval_max_steps: int = 300  # env steps per evaluation episode
+    out: str = "runs/demo"  # data, checkpoints and logs
+    report: str = "reports/demo"  # report.md + report.json
+    preset: str = "small"  # training preset
+    workers: int = 2  # collection worker processes
+    sets: dict = field(default_factory=lambda: dict(DEMO_SETS))  # training overrides
+
+
+def collect_data(cfg: DemoConfig, root: Path, image_size: int, cameras: tuple[str, ...]) -> Path:
+    from avavla.data.collect import CollectConfig, collect
+
+    if (root / "meta" / "info.json").exists():
+        return root
+    return collect(CollectConfig(suite=cfg.tasks, episodes_per_task=cfg.episodes_per_task, out=str(root),
+                                 workers=cfg.workers, image_size=image_size, cameras=cameras))
+
+
+def evaluate_checkpoint(path: Path, cfg: DemoConfig, out: Path) -> dict:
+    from avavla.envs import EnvConfig
+    from avavla.evaluation import evaluate
+    from avavla.policy import AVAPolicy
+
+    policy = AVAPolicy.from_pretrained(path).eval()
+    env_cfg = EnvConfig(image_size=policy.config.image_size, cameras=policy.config.cameras)
+    res = evaluate(policy, cfg.tasks, episodes_per_task=cfg.eval_episodes, max_steps=cfg.eval_max_steps,
+                   n_envs=min(2, cfg.eval_episodes), out_dir=out, env_cfg=env_cfg)
+    return {"per_task": {t: r["pc_success"] for t, r in res["per_task"].items()},
+            "overall": res["overall"]["pc_success"], **policy.usage_summary()}
+
+
+def latency(path: Path) -> dict:
+    from avavla.bench.latency import bench_batch1
+    from avavla.policy import AVAPolicy
+
+    policy = AVAPolicy.from_pretrained(path).eval()
+    rows = bench_batch1(policy, n=50, warmup=5, adaptive_depth=2, trained_gate=True)["rows"]
+    return {"adaptive_ms": rows["adaptive"]["mean_ms"], "adaptive_steps": rows["adaptive"]["mean_steps"],
+            "direct_ms": rows["direct"]["mean_ms"], "fixed_10_ms": rows["fixed_10"]["mean_ms"]}
+
+
+def format_table(report: dict) -> str:
+    bc, full = report["eval"]["bc"], report["eval"]["full"]
+    lines = [f"{'task':<28} {'BC only':>8} {'AVA-VLA':>8}"]
+    for task in bc["per_task"]:
+        lines.append(f"{task:<28} {bc['per_task'][task]:>7.0f}% {full['per_task'][task]:>7.0f}%")
+    lines.append(f"{'mean':<28} {bc['overall']:>7.0f}% {full['overall']:>7.0f}%")
+    lat = report["latency"]
+    lines.append(f"\nmean reasoning iterations per control step: BC {bc['mean_reasoning_iterations']:.2f} "
+                 f"(fixed), AVA-VLA {full['mean_reasoning_iterations']:.2f} (exit gate, tau={report['tau']:.2f})")
+    lines.append(f"latency at batch 1: adaptive {lat['adaptive_ms']:.2f} ms ({lat['adaptive_steps']:.2f} iterations), "
+                 f"depth 1 {lat['direct_ms']:.2f} ms, depth 10 {lat['fixed_10_ms']:.2f} ms")
+    lines.append("stage times (s): " + ", ".join(f"{k} {v:.0f}" for k, v in report["seconds"].items()))
+    return "\n".join(lines)
+
+
+def run_demo(cfg: DemoConfig, progress: bool = True) -> dict:
+    from avavla.policy import AVAPolicy
+    from avavla.training.pipeline import train
+
+    out, seconds = Path(cfg.out), {}
+    train_cfg = TrainConfig.preset_config(cfg.preset).override(
+        {**cfg.sets, "data.root": str(out / "data"), "out_dir": str(out), "suite": cfg.tasks})
+    t0 = time.time()
+    collect_data(cfg, out / "data", train_cfg.model.image_size, train_cfg.model.cameras)
+    seconds["collect"] = time.time() - t0
+    for stage in ("bc", "warmup", "ppo", "calibrate"):
+        t0 = time.time()
+        train(train_cfg, [stage], resume=True, show_progress=progress)
+        seconds[stage] = time.time() - t0
+    t0 = time.time()
+    report = {"config": asdict(cfg), "seconds": seconds,
+              "eval": {"bc": evaluate_checkpoint(out / "bc" / "policy", cfg, out / "eval_bc"),
+                       "full": evaluate_checkpoint(out / "calibrate" / "policy", cfg, out / "eval_full")},
+              "latency": latency(out / "calibrate" / "policy"),
+              "tau": AVAPolicy.from_pretrained(out / "calibrate" / "policy").config.tau}
+    seconds["eval"] = time.time() - t0
+    return report
+
+
+def write_report(report: dict, folder: Path, command: str) -> str:
+    table = format_table(report)
+    atomic_write_text(folder / "report.json", json.dumps(report, indent=2) + "\n")
+    atomic_write_text(folder / "report.md", f"# avavla demo\n\n```\n{table}\n```\n\nreproduce: `{command}`\n")
+    return table
+
+
+def cli_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="avavla demo", description=__doc__.split("\n")[0])
+    ap.add_argument("--tasks", default=DemoConfig.tasks)
+    ap.add_argument("--episodes-per-task", type=int, default=DemoConfig.episodes_per_task)
+    ap.add_argument("--eval-episodes", type=int, default=DemoConfig.eval_episodes)
+    ap.add_argument("--eval-max-steps", type=int, default=DemoConfig.eval_max_steps)
+    ap.add_argument("--out", default=DemoConfig.out)
+    ap.add_argument("--report", default=DemoConfig.report)
+    ap.add_argument("--workers", type=int, default=DemoConfig.workers)
+    ap.add_argument("--tiny", action="store_true", help="a seconds-long smoke run (tiny model, a few steps)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training override")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    from avavla.training.cli import parse_sets
+
+    sets = dict(TINY_SETS if args.tiny else DEMO_SETS) | parse_sets(args.set)
+    cfg = DemoConfig(tasks=args.tasks, episodes_per_task=args.episodes_per_task, eval_episodes=args.eval_episodes,
+                     eval_max_steps=args.eval_max_steps, out=args.out, report=args.report, workers=args.workers,
+                     preset="tiny" if args.tiny else "small", sets=sets)
+    try:
+        report = run_demo(cfg, progress=not args.no_progress)
+    except ValueError as e:
+        raise SystemExit(f"avavla demo: {e}") from None
+    command = "avavla demo " + shlex.join(argv)
+    print(write_report(report, Path(cfg.report), command))
+    print(f"report: {cfg.report}/report.md\nreproduce: {command}")
+    return 0

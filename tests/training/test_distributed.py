@@ -1,0 +1,78 @@
+"""torchrun with 2 CPU processes (gloo): DDP keeps every rank's parameters identical."""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from avavla.data import make_synthetic_dataset
+from avavla.training.run import JsonlLogger, StageRun, init_distributed
+
+
+def test_two_process_ddp_keeps_ranks_identical(tmp_path):
+    data = make_synthetic_dataset(tmp_path / "ds", episodes_per_task=2, image_size=32)
+    out = tmp_path / "run"
+    worker = Path(__file__).with_name("ddp_worker.py")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                          "29517", str(worker), str(data), str(out)], capture_output=True, text=True, timeout=600,
+                         env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    ranks = [torch.load(out / f"rank{r}_from_disk.pt") for r in (0, 1)]
+    assert ranks[0]["world"] == ranks[1]["world"] == 2
+    assert ranks[0]["params"].keys() == ranks[1]["params"].keys()
+    assert (out / "bc" / "trainer_state.json").exists() and (out / "warmup" / "trainer_state.json").exists()
+
+
+def test_ddp_training_step_identical_across_ranks(tmp_path):
+    """Each rank trains on its own shard; after the steps, all parameters must match bit for bit."""
+    data = make_synthetic_dataset(tmp_path / "ds", episodes_per_task=2, image_size=32)
+    script = tmp_path / "step_worker.py"
+    script.write_text(STEP_WORKER)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port",
+                          "29518", str(script), str(data), str(tmp_path)], capture_output=True, text=True,
+                         timeout=600, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    p0, p1 = (torch.load(tmp_path / f"params{r}.pt") for r in (0, 1))
+    init = torch.load(tmp_path / "init0.pt")
+    assert all(torch.equal(p0[k], p1[k]) for k in p0), "ranks diverged"
+    assert any(not torch.equal(p0[k], init[k]) for k in p0), "training changed nothing"
+    b0, b1 = (torch.load(tmp_path / f"batch{r}.pt") for r in (0, 1))
+    assert not torch.equal(b0, b1), "ranks must read different shards"
+
+
+STEP_WORKER = '''
+import sys
+from pathlib import Path
+import torch, torch.distributed as dist
+from avavla.data import DemoDataset, load_stats
+from avavla.policy import AVAPolicy
+from avavla.training.config import TrainConfig
+from avavla.training.run import JsonlLogger, StageRun, init_distributed, seed_everything
+from avavla.training.supervised import batches, run_supervised
+
+data, out = sys.argv[1], Path(sys.argv[2])
+d = init_distributed("cpu")
+cfg = TrainConfig.preset_config("tiny").override({"model.image_size": 32, "model.cnn_channels": [8, 16],
+                                                   "bc.steps": 5, "bc.ckpt_every": 100})
+seed_everything(100 + d.rank)  # different init per rank: DDP must broadcast rank 0's weights
+policy = AVAPolicy(cfg.model, stats=load_stats(data))
+ds = DemoDataset(data, chunk_size=cfg.model.chunk_size)
+run = StageRun("bc", out / "run", JsonlLogger(out / "log.jsonl", d.is_main), d, "cpu", seed=0, show_progress=False)
+first = next(batches(ds, 8, run))
+torch.save(first["observation.state"], out / f"batch{d.rank}.pt")
+if d.is_main:
+    ref = AVAPolicy(cfg.model, stats=load_stats(data))
+seed_everything(100)
+init = AVAPolicy(cfg.model, stats=load_stats(data)).state_dict()
+if d.is_main:
+    torch.save(init, out / "init0.pt")
+run_supervised(policy, cfg.bc, run, ds)
+torch.save(policy.state_dict(), out / f"params{d.rank}.pt")
+dist.barrier()
+dist.destroy_process_group()
+'''
