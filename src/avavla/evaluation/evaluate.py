@@ -97,6 +97,7 @@ def run_batch(venv: gym.vector.VectorEnv, runner: PolicyRunner, seeds: list[int]
 
 
 def _write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
+    """mp4 of (H, W, 3) frames; 30 fps plays the 80 Hz control loop at ~0.4x so motions can be followed."""
     import imageio
 
     path.parent.mkdir(parents=True, exist_ok=True)
