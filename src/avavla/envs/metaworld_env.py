@@ -100,8 +100,13 @@ class MetaWorldEnv(gym.Env):
 
     # --- task -------------------------------------------------------------------------------
     def set_task(self, task: str, instruction: str | None = None) -> None:
-        """Switch to another task (rebuilds the MuJoCo model); the next reset starts it."""
+        """Switch to another task (rebuilds the MuJoCo model); the next reset starts it.
+
+        `instruction` defaults to the config's override when `task` is the config's task.
+        """
         task = canonical_task(task)
+        if instruction is None and task == self.cfg.task:
+            instruction = self.cfg.instruction
         if self._mw is None or task != self.task:
             self.close()
             self._mw = _make_metaworld(task, self.cfg.max_steps)
