@@ -72,7 +72,7 @@ class AVAConfig:
     device: str = "cpu"  # "cpu", "cuda", "cuda:1", ...
     dtype: str = "float32"  # parameter dtype; autocast_bf16 adds bf16 autocast on CUDA
     autocast_bf16: bool = True  # bf16 autocast for inference/training on CUDA (ignored on CPU)
-    preset: str = "small"  # name this config was built from (informational)
+    preset_name: str = "small"  # preset this config was built from (informational)
 
     def __post_init__(self) -> None:
         self.cameras = tuple(self.cameras)
@@ -116,7 +116,7 @@ class AVAConfig:
     def preset(cls, name: str = "small", **overrides) -> AVAConfig:
         """A named preset with field overrides: AVAConfig.preset("paper", device="cuda")."""
         base = lookup("preset", name, PRESETS)
-        return cls(**{**base, "preset": name, **overrides})
+        return cls(**{**base, "preset_name": name, **overrides})
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

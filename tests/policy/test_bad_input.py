@@ -95,3 +95,10 @@ def test_bad_stats():
     with pytest.raises(ValueError, match=r"observation.state.mean has 3 values; expected 4"):
         AVAPolicy(AVAConfig.preset("tiny"), stats={"observation.state": {"mean": [0] * 3, "std": [1] * 4}})
     assert torch.is_tensor(AVAPolicy(AVAConfig.preset("tiny")).normalizer.has_stats)
+
+
+def test_default_config_serialises():
+    # regression: a field named like the `preset` classmethod took the method as its default
+    cfg = AVAConfig()
+    assert cfg.preset_name == "small"
+    assert AVAConfig.from_dict(__import__("json").loads(__import__("json").dumps(cfg.to_dict()))) == cfg

@@ -153,7 +153,7 @@ def run_benchmark(policy: AVAPolicy, n: int = 200, warmup: int = 20, adaptive_de
               "dynamic_reduction": ratios["dynamic_reduction"] >= TARGETS["dynamic_reduction_min"]}
     return {"batch1": b1, "batch32": b32, "ratios": ratios, "targets": TARGETS, "meets_target": checks,
             "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads(),
-                        "device": policy.config.device, "preset": policy.config.preset}}
+                        "device": policy.config.device, "preset": policy.config.preset_name}}
 
 
 def format_report(res: dict, command: str) -> str:
