@@ -124,6 +124,8 @@ class AVAConfig:
     @classmethod
     def from_dict(cls, data: dict) -> AVAConfig:
         fields = {f.name for f in dataclasses.fields(cls)}
+        if "preset" in data:  # checkpoints written before the field was renamed preset_name
+            data = {**{k: v for k, v in data.items() if k != "preset"}, "preset_name": data["preset"]}
         unknown = sorted(set(data) - fields)
         if unknown:
             lookup("config field", unknown[0], dict.fromkeys(fields))
