@@ -73,6 +73,7 @@ class PPOConfig:
     max_episode_steps: int = 200  # env step limit during rollouts
     log_every: int = 1
     ckpt_every: int = 5
+    torch_threads: int = 1  # CPU intra-op threads during Stage 3 (0: torch's default); see ppo.run_ppo
 
 
 @dataclass

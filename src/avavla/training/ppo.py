@@ -1,0 +1,226 @@
+"""Stage 3 (paper appendix, "Joint RL Fine-tuning"): PPO over reasoning updates and action chunks.
+
+Read top to bottom like CleanRL's ppo_continuous_action.py: rollout (ppo_rollout.EnvRunner),
+GAE over the flattened decision sequence (gae.gae), then epochs of minibatches of control steps
+with the clipped objective on both decision types and a value loss on every latent state.
+
+Everything of the policy trains (encoder, latent init, pi_phi, f_theta, action head) at
+lr_policy, the critic at lr_critic with its own optimiser; the exit gate does not (Stage 4
+calibrates it). Under torchrun each rank runs its own envs and DDP averages the gradients.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections import defaultdict
+from collections.abc import Iterable, Iterator
+
+import numpy as np
+import torch
+from torch import nn
+
+from avavla.policy import AVAPolicy
+from avavla.policy.inputs import check_observation
+from avavla.training.config import PPOConfig
+from avavla.training.ppo_rollout import Decisions, EnvRunner, Rollout, unroll_decisions
+from avavla.training.run import StageRun, clip_and_step, frozen
+
+
+# ---------------------------------------------------------------------------- the loss
+def ppo_terms(new: Decisions, mb: dict, cfg: PPOConfig) -> tuple[dict, dict]:
+    """(loss terms by name, already weighted: the caller sums them; detached stats) of a minibatch.
+
+    The entropy and smoothness terms are the direct gradient of the paper's reward: r_k depends
+    on the weights through H(pi_phi(. | z_k)) and dz, which the score-function term does not see
+    (both rewards also enter GAE, for what u_k does to later iterations). Note the sign: the
+    paper penalises pi_phi's entropy (denoising) where PPO usually adds an entropy bonus.
+    """
+    logratio = new.log_prob.float() - mb["log_prob"]  # (M, K+1)
+    ratio = logratio.exp()
+    adv = mb["advantages"]
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)  # normalised per minibatch, as in CleanRL
+    policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
+    value_loss = 0.5 * (new.values.float() - mb["returns"]).pow(2).mean()
+    entropy = new.reasoning_entropy.float().mean()
+    smoothness = new.smoothness.float().mean()
+    terms = {"policy": policy_loss, "value": cfg.value_coef * value_loss,
+             "reasoning_entropy": cfg.entropy_coef * entropy, "smoothness": cfg.smoothness_coef * smoothness}
+    with torch.no_grad():
+        stats = {"policy_loss": policy_loss, "value_loss": value_loss, "reasoning_entropy": entropy,
+                 "smoothness": smoothness, "approx_kl": ((ratio - 1) - logratio).mean(),  # the k3 estimator
+                 "clipfrac": ((ratio - 1).abs() > cfg.clip).float().mean()}
+    stats = {k: v.detach() for k, v in stats.items()}
+    return terms, stats
+
+
+class PPOLoss(nn.Module):
+    """forward(minibatch, bc_batch) -> (terms, stats); run.wrap puts DDP around this module."""
+
+    def __init__(self, policy: AVAPolicy, cfg: PPOConfig):
+        super().__init__()
+        self.policy, self.cfg = policy, cfg
+
+    def forward(self, mb: dict, bc_batch: dict | None = None) -> tuple[dict, dict]:
+        policy, cfg = self.policy, self.cfg
+        with policy._autocast():
+            ctx = policy.encode(check_observation(mb["obs"], policy.config, batched=True), carried=False)
+            new = unroll_decisions(policy.model, ctx, cfg.reasoning_steps, policy.config.n_action_steps,
+                                   u=mb["u"], action=mb["action"])
+        terms, stats = ppo_terms(new, mb, cfg)
+        if bc_batch is not None:  # against collapse: the action loss on demonstrations
+            bc_loss = policy(bc_batch, u_mode="mean")[0]
+            terms["bc"], stats["bc_loss"] = cfg.bc_coef * bc_loss, bc_loss.detach()
+        return terms, stats
+
+
+# ---------------------------------------------------------------------------- the update
+def make_optimizers(policy: AVAPolicy, cfg: PPOConfig) -> tuple[dict, dict]:
+    """({name: optimiser}, {name: params}): the policy at lr_policy, the critic at lr_critic.
+
+    Call with the exit gate frozen: parameters without requires_grad are left out.
+    """
+    critic = [p for p in policy.model.critic.parameters() if p.requires_grad]
+    ids = {id(p) for p in critic}
+    rest = [p for p in policy.parameters() if p.requires_grad and id(p) not in ids]
+    params = {"policy_optimizer": rest, "critic_optimizer": critic}
+    lrs = {"policy_optimizer": cfg.lr_policy, "critic_optimizer": cfg.lr_critic}
+    return {k: torch.optim.Adam(v, lr=lrs[k], eps=1e-5) for k, v in params.items()}, params  # eps as CleanRL
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    """1 - Var(returns - values) / Var(returns) over every decision; nan when returns are constant."""
+    var = returns.float().var()
+    return float("nan") if var == 0 else float(1 - (returns - values).float().var() / var)
+
+
+def ppo_update(loss_fn: nn.Module, optimizers: dict, params: dict, rollout: Rollout, cfg: PPOConfig,
+               demos: Iterator[dict] | None = None) -> dict:
+    """cfg.epochs passes over minibatches of cfg.minibatch_size control steps; mean stats by name."""
+    advantages, returns = rollout.advantages(cfg.gamma, cfg.gae_lambda)  # (T, N, K+1) each
+    stats = defaultdict(list)
+    for _ in range(cfg.epochs):
+        for idx in torch.randperm(rollout.n_steps).split(cfg.minibatch_size):
+            terms, mb_stats = loss_fn(rollout.minibatch(idx, advantages, returns),
+                                      next(demos) if demos is not None else None)
+            sum(terms.values()).backward()
+            for name, optimizer in optimizers.items():
+                mb_stats[name.replace("optimizer", "grad_norm")] = clip_and_step(optimizer, params[name], cfg.grad_clip)
+            for k, v in mb_stats.items():
+                stats[k].append(float(v))
+    out = {f"losses/{k}": float(np.mean(v)) for k, v in stats.items()}
+    out["losses/explained_variance"] = explained_variance(rollout.values, returns)
+    return out
+
+
+# ---------------------------------------------------------------------------- the stage
+def episode_metrics(episodes: list[dict]) -> dict:
+    """Over the episodes that finished this iteration (none: no keys, rather than a NaN)."""
+    out = {"charts/episodes": len(episodes)}
+    if episodes:
+        out["charts/success_rate"] = float(np.mean([e["success"] for e in episodes]))
+        out["charts/episode_return"] = float(np.mean([e["return"] for e in episodes]))
+        out["charts/episode_length"] = float(np.mean([e["length"] for e in episodes]))
+    return out
+
+
+def train_iteration(policy: AVAPolicy, loss_fn: nn.Module, optimizers: dict, params: dict, envs: EnvRunner,
+                    cfg: PPOConfig, demos: Iterator[dict] | None, world_size: int = 1) -> tuple[dict, int]:
+    """One rollout (eval mode, no grad) and one update (train mode): (metrics, env steps on this rank)."""
+    t0 = time.perf_counter()
+    policy.eval()
+    rollout, episodes, env_steps = envs.collect(policy)
+    t1 = time.perf_counter()
+    policy.train()
+    metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg, demos)
+    t2 = time.perf_counter()
+    metrics.update(episode_metrics(episodes))
+    metrics.update({
+        "charts/SPS": env_steps * world_size / (t2 - t0),  # env steps per second of this iteration
+        "charts/rollout_SPS": env_steps * world_size / (t1 - t0),
+        "charts/mean_reasoning_iterations": float(cfg.reasoning_steps),  # fixed K: no gate in Stage 3
+        "charts/reasoning_reward": float(rollout.rewards[..., :-1].mean()),
+    })
+    if policy.config.action_head == "gaussian":
+        metrics["charts/action_log_std"] = float(policy.model.action_head.log_std.detach().mean())
+    return metrics, env_steps
+
+
+def check_ppo(policy: AVAPolicy, cfg: PPOConfig, tasks: list[str], demos) -> None:
+    if policy.config.action_head == "l1":
+        raise ValueError("PPO samples action chunks and needs their log-probabilities, but action_head='l1' is "
+                         "deterministic; train from Stage 1 on with model.action_head='gaussian' "
+                         "(`--set model.action_head=gaussian`)")
+    for name in ("iterations", "n_envs", "rollout_steps", "reasoning_steps", "minibatch_size", "epochs"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"ppo.{name}={getattr(cfg, name)} must be >= 1")
+    if not tasks:
+        raise ValueError("tasks is empty; give at least one Meta-World task for the rollouts")
+    if cfg.bc_coef > 0 and demos is None:
+        raise ValueError(f"ppo.bc_coef={cfg.bc_coef} > 0 needs demos (an iterable of training batches)")
+
+
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """Intra-op threads for the stage (0: unchanged). Stage 3 runs batches of n_envs control steps
+    and minibatches of tiny tensors, where extra threads only contend: on a busy 2-core box one
+    update of 128 control steps (small preset) took 0.3 s with 1 thread and 10 s with 2, and
+    rollouts ran ~115 env steps/s with 1 thread against ~15 with 2."""
+    saved = torch.get_num_threads()
+    if n > 0:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(saved)
+
+
+def _cycle(demos: Iterable[dict]) -> Iterator[dict]:
+    while True:
+        empty = True
+        for batch in demos:
+            empty = False
+            yield batch
+        if empty:
+            raise ValueError("demos yielded no batch")
+
+
+def run_ppo(policy: AVAPolicy, cfg: PPOConfig, run: StageRun, tasks: list[str], demos: Iterable[dict] | None = None,
+            async_envs: bool = True) -> dict:
+    """Train `policy` in place for cfg.iterations (resuming a killed run of this stage); last metrics.
+
+    The caller loads the policy from run.dir / "policy" when resuming; here the optimisers, RNG
+    and iteration come back. async_envs=False steps the envs in-process (tests).
+    """
+    check_ppo(policy, cfg, tasks, demos)
+    status = run.status()
+    if status and status["done"]:
+        return dict(status.get("metrics", {}))
+    # g_omega is calibrated in Stage 4, not trained here
+    with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
+        optimizers, params = make_optimizers(policy, cfg)
+        start = run.resume(optimizers) if status else 0
+        env_steps = int((status or {}).get("metrics", {}).get("charts/env_steps", 0))
+        loss_fn = run.wrap(PPOLoss(policy, cfg))
+        bc = _cycle(demos) if cfg.bc_coef > 0 else None
+        envs = EnvRunner(policy, tasks, cfg, run.seed, run.dist.rank, run.dist.world_size, async_envs,
+                         first_episode=start * cfg.n_envs * cfg.rollout_steps)  # fresh seeds after a resume
+        metrics: dict = {}
+        try:
+            with run.progress(cfg.iterations, initial=start) as bar:
+                for it in range(start, cfg.iterations):
+                    metrics, steps = train_iteration(policy, loss_fn, optimizers, params, envs, cfg, bc,
+                                                     run.dist.world_size)
+                    env_steps += steps * run.dist.world_size
+                    metrics["charts/env_steps"] = env_steps
+                    step = it + 1
+                    bar.update(1)
+                    bar.set_postfix(kl=f"{metrics['losses/approx_kl']:.4f}", sps=f"{metrics['charts/SPS']:.0f}")
+                    if step % cfg.log_every == 0 or step == cfg.iterations:
+                        run.log(step, metrics)
+                    if step % cfg.ckpt_every == 0 and step < cfg.iterations:
+                        run.save(policy, step, done=False, objects=optimizers, metrics=metrics)
+        finally:
+            envs.close()
+        run.save(policy, cfg.iterations, done=True, objects=optimizers, metrics=metrics)
+    return metrics

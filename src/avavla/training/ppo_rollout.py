@@ -1,0 +1,276 @@
+"""Stage 3 rollouts: the decision sequence of a control step, the rollout buffer, the env loop.
+
+One control step is K + 1 decisions (DESIGN.md section 2): K reasoning updates u_k ~ pi_phi(. | z_k)
+with z_{k+1} = z_k + f_theta(z_k, u_k), then one action chunk a ~ pi_psi(. | z_K) whose first
+n_action_steps actions are executed. Every latent state z_0..z_K has a critic value V(z_k).
+Rewards (paper sec. "RL-based Latent Reasoning Denoising"): iteration k earns
+-lambda1 * H(pi_phi(. | z_k)) - lambda2 * ||z_{k+1} - z_k||^2, the action decision the task reward.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from avavla.envs import EVAL_SEED_OFFSET
+from avavla.model.action_head import ActionOutput
+from avavla.model.ava import AVAModel, ReasoningContext
+from avavla.model.reasoning_policy import gaussian_entropy, gaussian_log_prob
+from avavla.policy import AVAPolicy
+from avavla.policy.inputs import check_observation, image_key
+from avavla.training.config import PPOConfig
+from avavla.training.gae import gae
+
+PREV_ACTION, PREV_LATENT = "observation.prev_action", "observation.prev_latent"
+
+
+# ---------------------------------------------------------------------------- one control step
+@dataclass
+class Decisions:
+    """The K + 1 decisions of one control step for a batch, in sequence order."""
+
+    u: torch.Tensor  # (B, K, U) reasoning updates
+    action: torch.Tensor  # (B, H, A) normalised action chunk
+    log_prob: torch.Tensor  # (B, K+1) log pi_phi(u_k | z_k) for k < K, then log pi_psi(executed chunk | z_K)
+    values: torch.Tensor  # (B, K+1) V(z_0) .. V(z_K)
+    reasoning_entropy: torch.Tensor  # (B, K) H(pi_phi(. | z_k))
+    smoothness: torch.Tensor  # (B, K) ||z_{k+1} - z_k||^2
+    z_final: torch.Tensor  # (B, Dz) z_K (the next step's h_{t-1} when history has "latent")
+
+
+def executed_part(out: ActionOutput, n_exec: int) -> ActionOutput:
+    """The head's distribution over the first n_exec actions of the chunk: only those reach the env."""
+    return ActionOutput(mean=out.mean[:, :n_exec].float(),
+                        log_std=None if out.log_std is None else out.log_std.float(),
+                        logits=None if out.logits is None else out.logits[:, :n_exec].float())
+
+
+def unroll_decisions(model: AVAModel, ctx: ReasoningContext, n_steps: int, n_exec: int,
+                     u: torch.Tensor | None = None, action: torch.Tensor | None = None) -> Decisions:
+    """Sample a control step's decisions (u, action None) or re-evaluate stored ones under new weights."""
+    z = model.init_latent(ctx)
+    latents, steps = [z], []
+    for k in range(n_steps):
+        steps.append(model.step(z, ctx, u_mode="sample", u=None if u is None else u[:, k]))
+        z = steps[-1].z
+        latents.append(z)
+    head = model.action_head
+    out = model.act(z, ctx)
+    action = head.sample(out) if action is None else action
+    pooled = ctx.obs.pooled.detach()
+    # The critic reads detached inputs: its loss trains the critic alone (lr_critic), never the
+    # encoder or the latent path, which the policy optimiser owns (lr_policy).
+    values = torch.stack([model.critic(zk.detach(), pooled) for zk in latents], 1)  # (B, K+1)
+    # float32 under bf16 autocast: PPO's ratio exp(new - old) of log-probs summed over U or a chunk
+    gauss = [(s.u.float(), s.u_mean.float(), s.u_log_std.float()) for s in steps]
+    log_prob = [gaussian_log_prob(*g) for g in gauss] + [head.log_prob(executed_part(out, n_exec),
+                                                                       action[:, :n_exec].float())]
+    return Decisions(u=torch.stack([s.u for s in steps], 1), action=action,
+                     log_prob=torch.stack(log_prob, 1),  # (B, K+1)
+                     values=values,
+                     reasoning_entropy=torch.stack([gaussian_entropy(g[2]) for g in gauss], 1),  # (B, K)
+                     smoothness=torch.stack([s.dz.float().pow(2).sum(-1) for s in steps], 1),  # (B, K)
+                     z_final=z)
+
+
+def reasoning_rewards(dec: Decisions, cfg: PPOConfig) -> torch.Tensor:
+    """(B, K): -lambda1 * H(pi_phi) - lambda2 * ||dz||^2. The paper *penalises* the entropy of
+    pi_phi ("penalize excessive uncertainty in the reasoning update distribution", sec. RL-based
+    Latent Reasoning Denoising), the opposite sign of PPO's usual exploration bonus."""
+    return -cfg.entropy_coef * dec.reasoning_entropy.float() - cfg.smoothness_coef * dec.smoothness.float()
+
+
+@torch.no_grad()
+def sample_step(policy: AVAPolicy, obs: dict, n_steps: int) -> Decisions:
+    """Encode once (the model's context caches keys/values for all K iterations), then sample."""
+    with policy._autocast():
+        ctx = policy.encode(check_observation(obs, policy.config, batched=True), carried=False)
+        dec = unroll_decisions(policy.model, ctx, n_steps, policy.config.n_action_steps)
+    return Decisions(**{f.name: getattr(dec, f.name).float() for f in dataclasses.fields(dec)})
+
+
+@torch.no_grad()
+def state_value(policy: AVAPolicy, obs: dict) -> torch.Tensor:
+    """(B,) V(z_0) of an observation: the bootstrap value after a rollout's last decision."""
+    with policy._autocast():
+        ctx = policy.encode(check_observation(obs, policy.config, batched=True), carried=False)
+        return policy.model.critic(policy.model.init_latent(ctx), ctx.obs.pooled).float()
+
+
+# ---------------------------------------------------------------------------- the rollout buffer
+@dataclass
+class Rollout:
+    """T control steps of N envs; decision tensors are (T, N, K+1), observations (T, N, ...)."""
+
+    obs: dict[str, torch.Tensor]  # policy inputs without "task": images, state, prev action/latent
+    tasks: list[str]  # (N,) instruction of each env (an env keeps its task)
+    u: torch.Tensor  # (T, N, K, U)
+    action: torch.Tensor  # (T, N, H, A)
+    log_prob: torch.Tensor  # (T, N, K+1)
+    values: torch.Tensor  # (T, N, K+1)
+    rewards: torch.Tensor  # (T, N, K+1)
+    dones: torch.Tensor  # (T, N) the episode ended while this step's chunk ran
+    n_exec: torch.Tensor  # (T, N) env steps the chunk executed
+    last_value: torch.Tensor  # (N,) V(z_0) after the last step
+    reasoning_entropy: torch.Tensor  # (T, N, K)
+
+    @classmethod
+    def stack(cls, obs: list[dict], decisions: list[Decisions], task_rewards: list[torch.Tensor],
+              dones: list[torch.Tensor], n_exec: list[torch.Tensor], tasks: list[str], last_value: torch.Tensor,
+              cfg: PPOConfig) -> Rollout:
+        """Lists over control steps (each entry batched over envs) -> one buffer."""
+        dev = decisions[0].values.device
+        rewards = [torch.cat([reasoning_rewards(d, cfg), r.to(dev, torch.float32)[:, None]], 1)
+                   for d, r in zip(decisions, task_rewards)]  # (N, K+1) each
+
+        def field(name: str) -> torch.Tensor:  # (T, N, ...)
+            return torch.stack([getattr(d, name) for d in decisions])
+
+        return cls(obs={k: torch.stack([o[k] for o in obs]) for k in obs[0] if k != "task"}, tasks=list(tasks),
+                   u=field("u"), action=field("action"), log_prob=field("log_prob"), values=field("values"),
+                   rewards=torch.stack(rewards), dones=torch.stack(dones).to(dev, torch.float32),
+                   n_exec=torch.stack(n_exec).to(dev, torch.float32), last_value=last_value.to(dev),
+                   reasoning_entropy=field("reasoning_entropy"))
+
+    @property
+    def n_steps(self) -> int:
+        return self.u.shape[0] * self.u.shape[1]
+
+    def advantages(self, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """GAE over each env's flattened sequence u_0..u_{K-1}, a_t, u_0, ..: (T, N, K+1) twice.
+
+        lambda applies per decision, inside a control step too. An episode cut by max_episode_steps
+        ends the bootstrap like a success does (as CleanRL does; the final frame is never encoded).
+        """
+        T, N, D = self.rewards.shape
+        discounts = torch.ones_like(self.rewards)
+        discounts[..., -1] = gamma ** self.n_exec  # action decision -> the next step's first iteration
+        dones = torch.zeros_like(self.rewards)
+        dones[..., -1] = self.dones
+        seq = lambda x: x.permute(0, 2, 1).reshape(T * D, N)  # noqa: E731  (T*(K+1), N) in decision order
+        adv, ret = gae(seq(self.rewards), seq(self.values), seq(dones), seq(discounts), lam, self.last_value)
+        back = lambda x: x.reshape(T, D, N).permute(0, 2, 1)  # noqa: E731
+        return back(adv), back(ret)
+
+    def minibatch(self, idx: torch.Tensor, advantages: torch.Tensor, returns: torch.Tensor) -> dict:
+        """Control steps idx (flat over T * N) with everything the loss needs."""
+        N = len(self.tasks)
+        flat = lambda x: x.flatten(0, 1)[idx.to(x.device)]  # noqa: E731
+        obs = {k: flat(v) for k, v in self.obs.items()}
+        obs["task"] = [self.tasks[i % N] for i in idx.tolist()]
+        return {"obs": obs, "u": flat(self.u), "action": flat(self.action), "log_prob": flat(self.log_prob),
+                "values": flat(self.values), "advantages": flat(advantages), "returns": flat(returns)}
+
+
+# ---------------------------------------------------------------------------- the env loop
+def task_reward(env_reward: np.ndarray, success: np.ndarray, cfg: PPOConfig) -> np.ndarray:
+    """success_reward on the first success (it ends the episode), plus the scaled shaped reward."""
+    r = cfg.success_reward * success.astype(np.float32)
+    return r + cfg.shaped_scale * env_reward.astype(np.float32) if cfg.shaped_reward else r
+
+
+def env_configs(policy: AVAPolicy, tasks: list[str], n_envs: int, rank: int, max_steps: int) -> list:
+    """Tasks round-robin over every env of every rank (rank r holds envs r*n .. r*n + n - 1)."""
+    from avavla.envs import EnvConfig
+
+    c = policy.config
+    return [EnvConfig(task=tasks[(rank * n_envs + i) % len(tasks)], image_size=c.image_size, cameras=c.cameras,
+                      max_steps=max_steps) for i in range(n_envs)]
+
+
+class EnvRunner:
+    """One rank's envs, stepped a chunk at a time; episodes carry over from one rollout to the next.
+
+    Envs run with auto-reset disabled behind evaluation's EpisodeLatch, so an env whose episode
+    ends mid-chunk stays frozen for the rest of the chunk and is reset before the next step.
+    Episode seeds (< EVAL_SEED_OFFSET, never an evaluation layout) interleave ranks:
+    seed + rank + world_size * (episodes this rank started).
+    """
+
+    def __init__(self, policy: AVAPolicy, tasks: list[str], cfg: PPOConfig, seed: int, rank: int = 0,
+                 world_size: int = 1, async_: bool = True, first_episode: int = 0):
+        from avavla.envs.vector import make_vector_env
+        from avavla.evaluation.evaluate import make_eval_env
+
+        self.cfg, self.seed, self.rank, self.world, self.count = cfg, seed, rank, world_size, first_episode
+        cfgs = env_configs(policy, tasks, cfg.n_envs, rank, cfg.max_episode_steps)
+        self.venv = make_vector_env(cfgs, async_=async_, autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+                                    env_fn=make_eval_env)
+        self.N, self.pcfg = cfg.n_envs, policy.config
+        obs, info = self.venv.reset(seed=self._seeds(self.N))
+        self.tasks = [str(t) for t in info["task"]]
+        self.obs = obs
+        self.prev_action = torch.zeros(self.N, self.pcfg.action_dim)
+        self.prev_latent = torch.zeros(self.N, self.pcfg.latent_dim)
+        self.ep_return, self.ep_length = np.zeros(self.N), np.zeros(self.N, int)
+
+    def _seeds(self, n: int) -> list[int]:
+        seeds = [(self.seed + self.rank + self.world * (self.count + i)) % EVAL_SEED_OFFSET for i in range(n)]
+        self.count += n
+        return seeds
+
+    def policy_obs(self) -> dict:
+        """The current observation in the policy's input format (batched over envs, CPU tensors)."""
+        obs = {image_key(c): torch.from_numpy(np.ascontiguousarray(self.obs[image_key(c)])) for c in self.pcfg.cameras}
+        obs["observation.state"] = torch.from_numpy(np.asarray(self.obs["observation.state"], np.float32))
+        if "action" in self.pcfg.history:
+            obs[PREV_ACTION] = self.prev_action.clone()
+        if "latent" in self.pcfg.history:
+            obs[PREV_LATENT] = self.prev_latent.clone()
+        obs["task"] = list(self.tasks)
+        return obs
+
+    def execute(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
+        """Run an (N, E, A) chunk; (task reward, ended, n_exec, finished episodes) per env."""
+        reward, ended, n_exec = np.zeros(self.N, np.float32), np.zeros(self.N, bool), np.zeros(self.N, int)
+        success = np.zeros(self.N, bool)
+        for j in range(chunk.shape[1]):
+            self.obs, r, _, _, info = self.venv.step(np.clip(chunk[:, j], -1.0, 1.0))
+            live = ~ended
+            won = np.asarray(info["episode_success"], bool) & live
+            reward += np.where(live, task_reward(np.asarray(r), won, self.cfg), 0.0)
+            n_exec += live
+            success |= won
+            ended |= np.asarray(info["episode_end"], bool)
+        self.ep_return += reward
+        self.ep_length += n_exec
+        finished = [{"return": float(self.ep_return[i]), "success": bool(success[i]), "length": int(self.ep_length[i])}
+                    for i in np.flatnonzero(ended)]
+        return reward, ended, n_exec, finished
+
+    def next_history(self, chunk: np.ndarray, z_final: torch.Tensor, ended: np.ndarray, n_exec: np.ndarray) -> None:
+        """h_{t-1} for the next step (the last executed action, z_K); reset the envs that ended."""
+        last = torch.from_numpy(chunk[np.arange(self.N), np.maximum(n_exec, 1) - 1].astype(np.float32))
+        self.prev_action, self.prev_latent = last, z_final.float().cpu()
+        if ended.any():
+            seeds = iter(self._seeds(int(ended.sum())))
+            self.obs, _ = self.venv.reset(seed=[next(seeds) if e else None for e in ended],
+                                          options={"reset_mask": ended.copy()})
+            self.prev_action[ended], self.prev_latent[ended] = 0.0, 0.0
+            self.ep_return[ended], self.ep_length[ended] = 0.0, 0
+
+    def collect(self, policy: AVAPolicy) -> tuple[Rollout, list[dict], int]:
+        """cfg.rollout_steps control steps with sampled u and actions: (rollout, finished episodes, env steps)."""
+        cfg, E = self.cfg, self.pcfg.n_action_steps
+        obs, decisions, rewards, dones, n_execs, episodes = [], [], [], [], [], []
+        for _ in range(cfg.rollout_steps):
+            obs.append(self.policy_obs())
+            dec = sample_step(policy, obs[-1], cfg.reasoning_steps)
+            chunk = policy.normalizer.unaction(dec.action[:, :E]).cpu().numpy()  # (N, E, A) env units
+            reward, ended, n_exec, finished = self.execute(chunk)
+            self.next_history(chunk, dec.z_final, ended, n_exec)
+            decisions.append(dec)
+            rewards.append(torch.from_numpy(reward))
+            dones.append(torch.from_numpy(ended))
+            n_execs.append(torch.from_numpy(n_exec))
+            episodes += finished
+        last_value = state_value(policy, self.policy_obs())
+        rollout = Rollout.stack(obs, decisions, rewards, dones, n_execs, self.tasks, last_value, cfg)
+        return rollout, episodes, int(sum(int(n.sum()) for n in n_execs))
+
+    def close(self) -> None:
+        self.venv.close()

@@ -1,0 +1,182 @@
+"""Stage 3 PPO: the decision-sequence layout, an update on a bandit with a known optimum, and a
+smoke run on Meta-World reach-v3 that checkpoints, is killed and resumes."""
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+import avavla.training.ppo as ppo_module
+from avavla.config import AVAConfig
+from avavla.policy import AVAPolicy
+from avavla.training.config import PPOConfig, TrainConfig
+from avavla.training.gae import gae
+from avavla.training.ppo import PPOLoss, make_optimizers, ppo_update, run_ppo
+from avavla.training.ppo_rollout import Rollout, sample_step
+from avavla.training.run import JsonlLogger, StageRun, frozen
+from avavla.utils.fake import fake_obs
+
+CLEANRL_KEYS = ("losses/policy_loss", "losses/value_loss", "losses/approx_kl", "losses/clipfrac",
+                "losses/explained_variance", "losses/reasoning_entropy", "charts/SPS",
+                "charts/mean_reasoning_iterations")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny tensors: intra-op threads only contend on a busy 2-core box (run_ppo does the same)."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+
+
+def tiny_policy(**overrides) -> AVAPolicy:
+    torch.manual_seed(0)
+    return AVAPolicy(AVAConfig.preset("tiny", action_head="gaussian", **overrides))
+
+
+def stage_run(root) -> StageRun:
+    return StageRun(stage="ppo", root=root, logger=JsonlLogger(root / "log.jsonl", True), show_progress=False)
+
+
+def policy_obs(cfg: AVAConfig, batch_size: int) -> dict:
+    obs = {k: (torch.as_tensor(v) if k != "task" else v) for k, v in fake_obs(cfg, batch_size).items()}
+    obs["observation.prev_action"] = torch.zeros(batch_size, cfg.action_dim)
+    return obs
+
+
+# ---------------------------------------------------------------------------- decision sequence
+def test_rollout_flattens_steps_into_one_decision_sequence():
+    # T = 2 control steps, N = 1 env, K = 1: decisions u, a, u, a. The chunks ran 2 and 3 env
+    # steps, so the action decisions discount by gamma^2 and gamma^3; 1 inside a control step.
+    T, N, K, gamma, lam = 2, 1, 1, 0.9, 0.95
+    rewards = torch.tensor([[[-0.1, 0.0]], [[-0.2, 1.0]]])  # (T, N, K+1)
+    values = torch.tensor([[[0.3, 0.4]], [[0.5, 0.6]]])
+    z = lambda *s: torch.zeros(*s)  # noqa: E731
+    rollout = Rollout(obs={}, tasks=["t"], u=z(T, N, K, 2), action=z(T, N, 4, 4), log_prob=z(T, N, K + 1),
+                      values=values, rewards=rewards, dones=torch.tensor([[0.0], [0.0]]),
+                      n_exec=torch.tensor([[2.0], [3.0]]), last_value=torch.tensor([0.7]), reasoning_entropy=z(T, N, K))
+    adv, ret = rollout.advantages(gamma, lam)
+    flat_adv, flat_ret = gae(rewards.flatten()[:, None], values.flatten()[:, None], torch.zeros(4, 1),
+                             torch.tensor([1.0, gamma**2, 1.0, gamma**3])[:, None], lam, torch.tensor([0.7]))
+    torch.testing.assert_close(adv.flatten(), flat_adv.flatten())
+    torch.testing.assert_close(ret.flatten(), flat_ret.flatten())
+
+
+# ---------------------------------------------------------------------------- a bandit with a known optimum
+A_STAR = 0.5  # every executed action dimension should go to 0.5 (normalised units)
+
+
+def bandit_rollout(policy: AVAPolicy, obs: dict, cfg: PPOConfig) -> tuple[Rollout, dict]:
+    """One control step per episode (N = batch, T = 1); task reward -(a - a*)^2 summed over the executed part."""
+    B, E = len(obs["task"]), policy.config.n_action_steps
+    policy.eval()
+    dec = sample_step(policy, obs, cfg.reasoning_steps)
+    reward = -(dec.action[:, :E] - A_STAR).pow(2).sum((1, 2))  # (B,)
+    rollout = Rollout.stack([obs], [dec], [reward], [torch.ones(B, dtype=torch.bool)], [torch.full((B,), E)],
+                            obs["task"], torch.zeros(B), cfg)
+    stats = {"distance": float((dec.action[:, :E].mean() - A_STAR).abs()), "reward": float(reward.mean()),
+             "reasoning_entropy": float(dec.reasoning_entropy.mean())}
+    return rollout, stats
+
+
+def train_bandit(entropy_coef: float, rounds: int = 6) -> tuple[dict, dict]:
+    policy = tiny_policy()
+    obs = policy_obs(policy.config, 16)
+    cfg = PPOConfig(reasoning_steps=2, lr_policy=3e-3, lr_critic=1e-3, epochs=2, minibatch_size=8,
+                    entropy_coef=entropy_coef, smoothness_coef=0.0)
+    with frozen(policy.model.exit_gate):
+        optimizers, params = make_optimizers(policy, cfg)
+        loss_fn = PPOLoss(policy, cfg)
+        _, before = bandit_rollout(policy, obs, cfg)
+        for _ in range(rounds):
+            rollout, _ = bandit_rollout(policy, obs, cfg)
+            policy.train()
+            metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg)
+        _, after = bandit_rollout(policy, obs, cfg)
+    assert all(k in metrics for k in CLEANRL_KEYS[:6])
+    return before, after
+
+
+@pytest.fixture(scope="module")
+def bandit():
+    return {coef: train_bandit(coef) for coef in (0.0, 0.05)}
+
+
+def test_update_moves_the_action_mean_to_the_optimum(bandit):
+    # measured: distance 0.53 -> 0.13, mean reward -3.2 -> -1.3 after 6 rounds
+    before, after = bandit[0.0]
+    assert after["distance"] < 0.5 * before["distance"]
+    assert after["reward"] > before["reward"] + 1.0
+
+
+def test_entropy_penalty_shrinks_the_reasoning_policy(bandit):
+    # the paper penalises H(pi_phi) (denoising): measured 3.35 -> 0.5 nats with lambda1 = 0.05, ~3.6 without
+    (before, penalised), (_, free) = bandit[0.05], bandit[0.0]
+    assert penalised["reasoning_entropy"] < before["reasoning_entropy"] - 1.5
+    assert penalised["reasoning_entropy"] < free["reasoning_entropy"] - 1.5
+    assert penalised["distance"] < 0.5 * before["distance"]  # the task is still learnt
+
+
+def test_bc_term_joins_the_loss():
+    policy = tiny_policy()
+    cfg = PPOConfig(reasoning_steps=2, minibatch_size=4, bc_coef=0.5)
+    rollout, _ = bandit_rollout(policy, policy_obs(policy.config, 4), cfg)
+    adv, ret = rollout.advantages(cfg.gamma, cfg.gae_lambda)
+    policy.train()
+    terms, stats = PPOLoss(policy, cfg)(rollout.minibatch(torch.arange(4), adv, ret),
+                                        fake_obs(policy.config, 4, with_action=True))
+    assert set(terms) == {"policy", "value", "reasoning_entropy", "smoothness", "bc"}
+    torch.testing.assert_close(terms["bc"], 0.5 * stats["bc_loss"])
+    sum(terms.values()).backward()
+    assert policy.model.action_head.trunk[0].weight.grad is not None
+
+
+def test_l1_head_is_refused_with_a_fix(tmp_path):
+    policy = AVAPolicy(AVAConfig.preset("tiny"))
+    with pytest.raises(ValueError, match="action_head='gaussian'"):
+        run_ppo(policy, PPOConfig(), stage_run(tmp_path), ["reach-v3"])
+
+
+# ---------------------------------------------------------------------------- Meta-World smoke run
+class Killed(Exception):
+    pass
+
+
+@pytest.mark.sim
+def test_run_ppo_on_reach_logs_checkpoints_and_resumes(tmp_path, monkeypatch):
+    train = TrainConfig.preset_config("tiny")
+    # max_episode_steps=10: episodes end within each iteration of 8 control steps x 2 env steps
+    cfg = dataclasses.replace(train.ppo, iterations=2, ckpt_every=1, max_episode_steps=10)
+    policy = AVAPolicy(train.model.with_overrides({"action_head": "gaussian"}))
+    gate = {k: v.clone() for k, v in policy.model.exit_gate.state_dict().items()}
+
+    real_update, calls = ppo_module.ppo_update, []
+
+    def killed_in_second_update(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise Killed
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(ppo_module, "ppo_update", killed_in_second_update)
+    with pytest.raises(Killed):
+        run_ppo(policy, cfg, stage_run(tmp_path), ["reach-v3"], async_envs=False)
+    monkeypatch.undo()
+    run = stage_run(tmp_path)
+    assert run.status()["step"] == 1 and not run.status()["done"]
+    assert (run.dir / "policy" / "model.safetensors").exists()
+
+    resumed = run.load_policy()
+    metrics = run_ppo(resumed, cfg, run, ["reach-v3"], async_envs=False)
+    assert run.status()["step"] == 2 and run.status()["done"]
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]  # the resumed run continued at iteration 2
+    for row in rows:
+        assert all(k in row for k in CLEANRL_KEYS + ("charts/success_rate", "charts/episode_return"))
+        assert row["charts/mean_reasoning_iterations"] == cfg.reasoning_steps
+    assert metrics["charts/env_steps"] == rows[0]["charts/env_steps"] * 2  # the step count carried over
+    for k, v in resumed.model.exit_gate.state_dict().items():
+        torch.testing.assert_close(v, gate[k])  # Stage 4 calibrates g_omega; PPO leaves it alone
+    assert all(p.requires_grad for p in resumed.model.exit_gate.parameters())
