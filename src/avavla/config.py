@@ -57,8 +57,8 @@ class AVAConfig:
     gate_hidden: int = 128  # exit gate MLP width
     tau: float = 0.55  # exit threshold: stop when g_omega(z) > tau (paper sec. 3.5)
     min_steps: int = 1  # reasoning iterations always run before the gate may exit
-    max_steps: int = 10  # K_max: iterations when the gate never fires
-    train_steps: int = 4  # iterations unrolled in BC / warmup forward passes
+    max_steps: int = 6  # K_max: iterations when the gate never fires
+    train_steps: int = 6  # iterations unrolled in BC / warmup (= max_steps: every exit depth is trained)
     deep_supervision: bool = True  # action loss at every iteration, so any exit depth acts well
 
     # --- action head pi_psi and critic

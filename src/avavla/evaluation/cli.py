@@ -25,6 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--perturb", action="append", default=[], metavar="NAME=SEVERITY[:SEED]",
                    help="perturbation to apply, repeatable (lighting, texture, camera_pose, object_mass, "
                         "joint_friction, action_noise, observation_delay)")
+    p.add_argument("--fixed-depth", type=int, help="AVA policies: run exactly this many reasoning iterations (no exit gate)")
+    p.add_argument("--tau", type=float, help="AVA policies: exit threshold (default: the checkpoint's calibrated tau)")
     p.add_argument("--sync", action="store_true", help="run envs in-process (SyncVectorEnv)")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -57,11 +59,21 @@ def cli_main(argv: list[str]) -> int:
     from avavla.evaluation.evaluate import evaluate
 
     policy = load_policy(args.policy)
+    if args.fixed_depth is not None or args.tau is not None:
+        if not hasattr(policy, "set_exit"):
+            raise SystemExit(f"--fixed-depth/--tau need an AVA checkpoint, not --policy {args.policy}")
+        if args.fixed_depth is not None:  # tau > 1 never exits early: exactly fixed_depth iterations
+            policy.set_exit(tau=2.0, min_steps=args.fixed_depth, max_steps=args.fixed_depth)
+        else:
+            policy.set_exit(tau=args.tau)
     env_cfg = EnvConfig(perturbations=tuple(PerturbationSpec.parse(p) for p in args.perturb),
                         **env_overrides(policy, args))
     info = evaluate(policy, args.suite, args.episodes_per_task, seed=args.seed, n_envs=args.n_envs,
                     max_steps=args.max_steps, n_videos=args.n_videos, out_dir=args.out, env_cfg=env_cfg,
                     async_=not args.sync, progress=not args.no_progress)
-    print(json.dumps({"per_group": info["per_group"], "overall": info["overall"]}, indent=2))
+    summary = {"per_group": info["per_group"], "overall": info["overall"]}
+    if hasattr(policy, "usage_summary"):
+        summary["reasoning"] = policy.usage_summary()
+    print(json.dumps(summary, indent=2))
     print(f"wrote {args.out}/eval_info.json\nreproduce: avavla eval {shlex.join(argv)}", file=sys.stderr)
     return 0

@@ -123,16 +123,33 @@ def summarise(per_task: dict[str, dict]) -> tuple[dict, dict]:
     return per_group, overall
 
 
+def _limit_torch_threads(n: int | None) -> int | None:
+    """Set torch's intra-op threads (if torch is loaded); returns the previous count.
+
+    The env workers render on the same cores: with 2 OpenMP threads the policy's small-batch
+    inference spins against them and ran 35x slower here (556 ms vs 16 ms per call, 2 cores).
+    """
+    import sys
+
+    torch = sys.modules.get("torch")
+    if torch is None or n is None:
+        return None
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    return previous
+
+
 def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int = 0, n_envs: int = 2,
              max_steps: int = 500, video_dir: str | Path | None = None, n_videos: int = 0,
              out_dir: str | Path | None = None, env_cfg: EnvConfig | None = None, async_: bool = True,
-             progress: bool = True) -> dict:
+             progress: bool = True, torch_threads: int | None = 1) -> dict:
     """Evaluate `policy` on every task of `suite`; returns (and writes to out_dir/eval_info.json)
     {"per_task", "per_group", "overall", "config"}.
 
     `env_cfg` is the template for every task (cameras, image size, perturbations); its task and
     max_steps are replaced. Videos of the first `n_videos` episodes (breadth-first over tasks)
-    go to `video_dir`, default out_dir/videos.
+    go to `video_dir`, default out_dir/videos. `torch_threads` (default 1) is torch's thread count
+    while evaluating; None leaves it alone.
     """
     tasks = resolve_suite(suite)
     _check_args(episodes_per_task, n_envs, max_steps, n_videos)
@@ -141,6 +158,7 @@ def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int
     if n_videos and video_dir is None:
         raise ValueError(f"n_videos={n_videos} needs video_dir or out_dir to write to")
     runner = PolicyRunner(policy)
+    threads = _limit_torch_threads(torch_threads)
     start = time.perf_counter()
     venv = make_vector_env(cfg, min(n_envs, episodes_per_task), async_=async_,
                            autoreset_mode=gym.vector.AutoresetMode.DISABLED, env_fn=make_eval_env)
@@ -154,6 +172,7 @@ def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int
     finally:
         bar.close()
         venv.close()
+        _limit_torch_threads(threads)
     per_group, overall = summarise(per_task)
     overall["eval_s"] = time.perf_counter() - start
     config = {"suite": suite, "episodes_per_task": episodes_per_task, "seed": seed, "n_envs": n_envs,
