@@ -21,6 +21,7 @@ from avavla.envs import eval_episode_seed, resolve_suite, task_group
 from avavla.envs.metaworld_env import IMAGE_PREFIX, EnvConfig, make_env
 from avavla.envs.vector import make_vector_env
 from avavla.evaluation.policies import PolicyRunner
+from avavla.utils.threads import torch_threads as limit_threads
 
 
 class EpisodeLatch(gym.Wrapper):
@@ -123,22 +124,6 @@ def summarise(per_task: dict[str, dict]) -> tuple[dict, dict]:
     return per_group, overall
 
 
-def _limit_torch_threads(n: int | None) -> int | None:
-    """Set torch's intra-op threads (if torch is loaded); returns the previous count.
-
-    The env workers render on the same cores: with 2 OpenMP threads the policy's small-batch
-    inference spins against them and ran 35x slower here (556 ms vs 16 ms per call, 2 cores).
-    """
-    import sys
-
-    torch = sys.modules.get("torch")
-    if torch is None or n is None:
-        return None
-    previous = torch.get_num_threads()
-    torch.set_num_threads(n)
-    return previous
-
-
 def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int = 0, n_envs: int = 2,
              max_steps: int = 500, video_dir: str | Path | None = None, n_videos: int = 0,
              out_dir: str | Path | None = None, env_cfg: EnvConfig | None = None, async_: bool = True,
@@ -158,21 +143,21 @@ def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int
     if n_videos and video_dir is None:
         raise ValueError(f"n_videos={n_videos} needs video_dir or out_dir to write to")
     runner = PolicyRunner(policy)
-    threads = _limit_torch_threads(torch_threads)
     start = time.perf_counter()
     venv = make_vector_env(cfg, min(n_envs, episodes_per_task), async_=async_,
                            autoreset_mode=gym.vector.AutoresetMode.DISABLED, env_fn=make_eval_env)
     bar = tqdm(total=len(tasks) * episodes_per_task, desc=f"eval {suite}", unit="ep", disable=not progress)
     try:
         per_task = {}
-        for t_idx, task in enumerate(tasks):
-            venv.call("set_task", task)
-            per_task[task] = _eval_task(venv, runner, task, t_idx, len(tasks), episodes_per_task, seed,
-                                        max_steps, n_videos, video_dir, bar)
+        with limit_threads(torch_threads):  # avavla.utils.threads: 1 thread beside the env workers
+            for t_idx, task in enumerate(tasks):
+                venv.call("set_task", task)
+                per_task[task] = _eval_task(venv, runner, task, t_idx, len(tasks), episodes_per_task, seed,
+                                            max_steps, n_videos, video_dir, bar)
     finally:
         bar.close()
         venv.close()
-        _limit_torch_threads(threads)
+
     per_group, overall = summarise(per_task)
     overall["eval_s"] = time.perf_counter() - start
     config = {"suite": suite, "episodes_per_task": episodes_per_task, "seed": seed, "n_envs": n_envs,

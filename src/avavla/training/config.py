@@ -54,7 +54,7 @@ class PPOConfig:
     iterations: int = 20  # rollout + update rounds
     n_envs: int = 4  # Meta-World envs per rank
     rollout_steps: int = 64  # control steps per env per iteration
-    reasoning_steps: int = 4  # fixed K during rollouts (the gate is not used in Stage 3)
+    reasoning_steps: int = 0  # fixed K during rollouts (the gate is not used in Stage 3); 0 = model max_steps
     lr_policy: float = 3e-5
     lr_critic: float = 1e-4
     clip: float = 0.2

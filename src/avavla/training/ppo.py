@@ -11,7 +11,7 @@ calibrates it). Under torchrun each rank runs its own envs and DDP averages the 
 
 from __future__ import annotations
 
-import contextlib
+import dataclasses
 import time
 from collections import defaultdict
 from collections.abc import Iterable, Iterator
@@ -25,6 +25,7 @@ from avavla.policy.inputs import check_observation
 from avavla.training.config import PPOConfig
 from avavla.training.ppo_rollout import Decisions, EnvRunner, Rollout, unroll_decisions
 from avavla.training.run import StageRun, clip_and_step, frozen
+from avavla.utils.threads import torch_threads
 
 
 # ---------------------------------------------------------------------------- the loss
@@ -160,21 +161,6 @@ def check_ppo(policy: AVAPolicy, cfg: PPOConfig, tasks: list[str], demos) -> Non
         raise ValueError(f"ppo.bc_coef={cfg.bc_coef} > 0 needs demos (an iterable of training batches)")
 
 
-@contextlib.contextmanager
-def torch_threads(n: int):
-    """Intra-op threads for the stage (0: unchanged). Stage 3 runs batches of n_envs control steps
-    and minibatches of tiny tensors, where extra threads only contend: on a busy 2-core box one
-    update of 128 control steps (small preset) took 0.3 s with 1 thread and 10 s with 2, and
-    rollouts ran ~115 env steps/s with 1 thread against ~15 with 2."""
-    saved = torch.get_num_threads()
-    if n > 0:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(saved)
-
-
 def _cycle(demos: Iterable[dict]) -> Iterator[dict]:
     while True:
         empty = True
@@ -192,6 +178,8 @@ def run_ppo(policy: AVAPolicy, cfg: PPOConfig, run: StageRun, tasks: list[str], 
     The caller loads the policy from run.dir / "policy" when resuming; here the optimisers, RNG
     and iteration come back. async_envs=False steps the envs in-process (tests).
     """
+    if cfg.reasoning_steps == 0:  # default: the policy's K_max
+        cfg = dataclasses.replace(cfg, reasoning_steps=policy.max_steps)
     check_ppo(policy, cfg, tasks, demos)
     status = run.status()
     if status and status["done"]:
