@@ -54,12 +54,16 @@ def collect_data(cfg: DemoConfig, root: Path, image_size: int, cameras: tuple[st
                                  workers=cfg.workers, image_size=image_size, cameras=cameras))
 
 
-def evaluate_checkpoint(path: Path, cfg: DemoConfig, out: Path) -> dict:
+def evaluate_checkpoint(path: Path, cfg: DemoConfig, out: Path, fixed_depth: bool = False) -> dict:
+    """Success per task; fixed_depth runs the depth the policy was trained at (a BC policy has no gate)."""
     from avavla.envs import EnvConfig
     from avavla.evaluation import evaluate
     from avavla.policy import AVAPolicy
 
     policy = AVAPolicy.from_pretrained(path).eval()
+    if fixed_depth:
+        depth = policy.config.train_steps
+        policy.set_exit(tau=2.0, min_steps=depth, max_steps=depth)
     env_cfg = EnvConfig(image_size=policy.config.image_size, cameras=policy.config.cameras)
     res = evaluate(policy, cfg.tasks, episodes_per_task=cfg.eval_episodes, max_steps=cfg.eval_max_steps,
                    n_envs=min(2, cfg.eval_episodes), out_dir=out, env_cfg=env_cfg)
@@ -108,7 +112,7 @@ def run_demo(cfg: DemoConfig, progress: bool = True) -> dict:
         seconds[stage] = time.time() - t0
     t0 = time.time()
     report = {"config": asdict(cfg), "seconds": seconds,
-              "eval": {"bc": evaluate_checkpoint(out / "bc" / "policy", cfg, out / "eval_bc"),
+              "eval": {"bc": evaluate_checkpoint(out / "bc" / "policy", cfg, out / "eval_bc", fixed_depth=True),
                        "full": evaluate_checkpoint(out / "calibrate" / "policy", cfg, out / "eval_full")},
               "latency": latency(out / "calibrate" / "policy"),
               "tau": AVAPolicy.from_pretrained(out / "calibrate" / "policy").config.tau}

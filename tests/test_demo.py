@@ -1,0 +1,27 @@
+"""Smoke run of the main job: `avavla demo --tiny` collects, trains the four stages, evaluates, reports."""
+
+import json
+
+import pytest
+
+from avavla.cli import main
+
+
+@pytest.mark.sim
+def test_demo_tiny_end_to_end(tmp_path, capsys):
+    argv = ["demo", "--tiny", "--tasks", "reach-v3", "--episodes-per-task", "3", "--eval-episodes", "1",
+            "--eval-max-steps", "15", "--out", str(tmp_path / "run"), "--report", str(tmp_path / "report"),
+            "--workers", "0", "--no-progress"]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "BC only" in out and "AVA-VLA" in out and "reproduce: avavla demo" in out
+    report = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert set(report["eval"]) == {"bc", "full"}
+    assert set(report["seconds"]) == {"collect", "bc", "warmup", "ppo", "calibrate", "eval"}
+    for stage in ("bc", "warmup", "ppo", "calibrate"):
+        assert json.loads((tmp_path / "run" / stage / "trainer_state.json").read_text())["done"]
+    assert (tmp_path / "run" / "calibrate" / "calibration.json").exists()
+    # a second run finds every stage done: it trains nothing, so the training log does not grow
+    before = (tmp_path / "run" / "log.jsonl").read_text()
+    assert main(argv) == 0
+    assert (tmp_path / "run" / "log.jsonl").read_text() == before
