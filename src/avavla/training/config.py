@@ -86,7 +86,8 @@ class CalibrateConfig:
     steps: int = 300  # BCE optimiser steps
     batch_size: int = 64
     lr: float = 1e-3
-    taus: tuple[float, ...] = (0.3, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 0.9)  # sweep grid
+    # sweep grid; LTT tests it from the top, so it reaches up to where exits are rare
+    taus: tuple[float, ...] = (0.3, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
     risk_epsilon: float = 0.1  # tolerated ||a_exit - a_full|| (normalised action units)
     risk_delta: float = 0.1  # tolerated probability of exceeding epsilon
     risk_confidence: float = 0.05  # LTT error level of the binomial bound
