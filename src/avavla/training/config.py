@@ -189,8 +189,10 @@ def _build(data: dict) -> TrainConfig:
 
 
 def _small() -> TrainConfig:
-    # the Gaussian head: same BC loss as "l1", plus the log-std PPO samples with (Stage 3)
-    return TrainConfig(model=AVAConfig.preset("small", action_head="gaussian"))
+    # the Gaussian head: same BC loss as "l1", plus the log-std PPO samples with (Stage 3).
+    # bc_coef=1: on MT10 (docs/results.md) 15 PPO iterations without the BC term fell from 47% to
+    # 13% success (the smoothness/entropy terms dominate the sparse task reward); with it, 48%.
+    return TrainConfig(model=AVAConfig.preset("small", action_head="gaussian"), ppo=PPOConfig(bc_coef=1.0))
 
 
 def _paper() -> TrainConfig:
