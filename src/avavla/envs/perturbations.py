@@ -9,6 +9,7 @@ model, so they never accumulate across episodes, and are redone when `set_task` 
 
 from __future__ import annotations
 
+import abc
 import operator
 from collections import deque
 from dataclasses import dataclass
@@ -62,7 +63,7 @@ class Perturbation(gym.Wrapper):
         """Change the world for the next episode (default: nothing; step-level wrappers override step)."""
 
 
-class ModelPerturbation(Perturbation):
+class ModelPerturbation(Perturbation, abc.ABC):
     """Edits arrays of the live MjModel relative to nominal values captured on first sight."""
 
     fields: tuple[str, ...] = ()  # attribute paths on MjModel, e.g. "vis.headlight.diffuse"
@@ -77,8 +78,9 @@ class ModelPerturbation(Perturbation):
             arr[...] = self._nominal[f]
         self._edit(model, arrays, rng)
 
+    @abc.abstractmethod
     def _edit(self, model, arrays: dict[str, np.ndarray], rng: np.random.Generator) -> None:
-        raise NotImplementedError
+        """Write the perturbed values into `arrays` (live views, reset to nominal just before)."""
 
 
 # --- visual --------------------------------------------------------------------------------
