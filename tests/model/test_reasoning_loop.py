@@ -92,3 +92,8 @@ def test_on_exit_reports_each_sample_once_at_its_depth(policy, obs):
 
     run(policy, obs, exit_at=exit_at, on_exit=on_exit)
     assert sorted(seen) == list(range(B))
+
+
+def test_scheduled_exit_beyond_max_steps_still_stops_at_max(policy, obs):
+    _, r = run(policy, obs, exit_at=torch.full((B,), 99), max_steps=5)
+    assert r.steps.tolist() == [5] * B

@@ -116,3 +116,16 @@ def test_history_latent_option():
     batch = fake_obs(p.config, 2, with_action=True)
     with pytest.raises(ValueError, match="observation.prev_latent"):
         p.train()(batch)
+
+
+def test_instruction_cache_is_dropped_when_weights_change():
+    torch.manual_seed(0)
+    a = AVAPolicy(AVAConfig.preset("tiny")).eval()
+    torch.manual_seed(1)
+    b = AVAPolicy(AVAConfig.preset("tiny")).eval()
+    obs = fake_obs(a.config, 2)
+    a.infer(obs)  # fills a's instruction cache with a's text tokens
+    a.load_state_dict(b.state_dict())
+    a.reset()
+    b.reset()
+    assert np.array_equal(a.infer(obs)["actions"], b.infer(obs)["actions"])

@@ -114,3 +114,39 @@ def test_cli_rejects_bad_overrides(dataset, tmp_path):
     assert res.returncode != 0 and "did you mean 'bc.steps'" in res.stderr
     res = subprocess.run(_cli(dataset, tmp_path, 2, "--stage", "bcc"), capture_output=True, text=True)
     assert res.returncode != 0 and "unknown stage 'bcc'" in res.stderr
+
+
+def test_override_of_an_optional_path_field():
+    cfg = TrainConfig.preset_config("tiny").override({"model.vision_path": "/models/siglip", "model.text_path": "null"})
+    assert cfg.model.vision_path == "/models/siglip" and cfg.model.text_path is None
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_resumed_batches_continue_the_uninterrupted_stream(dataset, tmp_path):
+    from avavla.data import DemoDataset
+    from avavla.training.run import JsonlLogger, StageRun
+    from avavla.training.supervised import batches
+
+    ds = DemoDataset(dataset, chunk_size=4)
+    run = StageRun("bc", tmp_path, JsonlLogger(tmp_path / "log.jsonl", False), seed=3)
+    whole = batches(ds, 16, run)
+    stream = [next(whole)["index"] for _ in range(30)]  # crosses several epochs
+    resumed = batches(ds, 16, run, start_step=17)
+    assert all(torch.equal(next(resumed)["index"], stream[k]) for k in range(17, 30))
+
+
+def test_latent_history_is_refused_by_supervised_stages(dataset, tmp_path):
+    cfg = tiny_cfg(dataset, tmp_path / "run", **{"model.history": ["action", "latent"]})
+    with pytest.raises(ValueError, match="no previous latent"):
+        train(cfg, ["bc"], show_progress=False)
+
+
+def test_kill_between_the_two_renames_is_recovered(tmp_path):
+    from avavla.utils.io import recover_interrupted_swap
+
+    old = tmp_path / ".bc.old-123"
+    old.mkdir()
+    (old / "trainer_state.json").write_text("{}")
+    assert recover_interrupted_swap(tmp_path / "bc")
+    assert (tmp_path / "bc" / "trainer_state.json").exists() and not old.exists()
+    assert not recover_interrupted_swap(tmp_path / "bc")

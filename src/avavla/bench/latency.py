@@ -69,7 +69,7 @@ def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, tr
 
     validated = check_observation(obs, cfg, batched=False)
     fns = {"direct": run(1), "fixed_3": run(3), "fixed_5": run(5), "fixed_10": run(10), "adaptive": run(None),
-           "encoder": lambda: policy.encode(validated, carried=True)}
+           "encoder": lambda: _encode_synced(policy, validated)}
     with torch.inference_mode():
         times = _interleaved(fns, n, warmup)
     rows = {k: _summary(v) for k, v in times.items()}
@@ -81,12 +81,19 @@ def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, tr
             "exit_source": "gate" if trained_gate else f"schedule (exit at {adaptive_depth}, gate evaluated)"}
 
 
+def _encode_synced(policy: AVAPolicy, validated: dict) -> None:
+    with policy._autocast():
+        policy.encode(validated, carried=True)
+    if policy.device.type == "cuda":
+        torch.cuda.synchronize()
+
+
 def _infer_scheduled(policy: AVAPolicy, obs: dict, depth: int) -> dict:
     """policy.infer's path with the exit depth forced; the gate still runs every iteration."""
     validated = check_observation(obs, policy.config, batched=False)
     ctx, result, _ = policy.reason(validated, exit_at=torch.full((1,), depth))
     actions = policy.normalizer.unaction(policy.model.act(result.z, ctx).mean.float())
-    return {"actions": actions[0].numpy(), "reasoning_steps": result.steps[0].item()}
+    return {"actions": actions[0].cpu().numpy(), "reasoning_steps": result.steps[0].item()}
 
 
 def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int = 0) -> dict:
@@ -100,6 +107,7 @@ def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int 
     policy.reset()  # a new stream of observations with another batch size
     obs = check_observation(fake_obs(cfg, batch), cfg, batched=True)
     exit_at = torch.as_tensor(np.random.default_rng(seed).integers(1, 11, size=batch))  # spread over 1..10
+    sync = torch.cuda.synchronize if policy.device.type == "cuda" else (lambda: None)
     # per-sample latency from the observation (end to end) and from the end of encoding (reasoning
     # stage, the part dynamic batching changes; the encoder pass is the same batch-32 pass in both)
     lat = {f"{m}_{s}": [] for m in ("dynamic", "synchronous") for s in ("e2e", "reasoning")}
@@ -113,15 +121,19 @@ def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int 
 
             def on_exit(rows, z, ctx):
                 policy.model.act(z, ctx)
-                done_at[rows] = time.perf_counter()
+                sync()
+                done_at[rows.cpu()] = time.perf_counter()
 
-            ctx = policy.encode(obs, carried=True)
-            t_enc = time.perf_counter()
-            result = policy.model.reason(ctx, 2.0, 1, 10, dynamic=dynamic, exit_at=exit_at,
-                                         on_exit=on_exit if dynamic else None)
-            if not dynamic:
-                policy.model.act(result.z, ctx)
-                done_at[:] = time.perf_counter()
+            with policy._autocast():
+                ctx = policy.encode(obs, carried=True)
+                sync()
+                t_enc = time.perf_counter()
+                result = policy.model.reason(ctx, 2.0, 1, 10, dynamic=dynamic, exit_at=exit_at,
+                                             on_exit=on_exit if dynamic else None)
+                if not dynamic:
+                    policy.model.act(result.z, ctx)
+                    sync()
+                    done_at[:] = time.perf_counter()
             lat[f"{mode}_e2e"].append(1e3 * (done_at.mean().item() - t0))
             lat[f"{mode}_reasoning"].append(1e3 * (done_at.mean().item() - t_enc))
         return fn

@@ -132,6 +132,7 @@ class AVAModel(nn.Module):
         """
         z = self.init_latent(ctx)
         B = z.shape[0]
+        exit_at = None if exit_at is None else exit_at.to(z.device)
         final, steps = torch.empty_like(z), torch.zeros(B, dtype=torch.long, device=z.device)
         active = torch.arange(B, device=z.device)  # original batch index of each sample still reasoning
         trace = []  # (rows, scores) per iteration, written into a table once at the end
@@ -139,7 +140,7 @@ class AVAModel(nn.Module):
         def exits(score: torch.Tensor, rows: torch.Tensor, k: int) -> torch.Tensor:
             if exit_at is None:
                 return exit_now(score, k, tau, min_steps, max_steps)
-            return exit_at[rows] <= k + 1
+            return (exit_at[rows] <= k + 1) | (k + 1 >= max_steps)
 
         for k in range(max_steps):
             z = self.step(z, ctx).z

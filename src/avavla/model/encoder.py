@@ -55,6 +55,14 @@ class MultimodalEncoder(nn.Module):
         self._text_cache.clear()  # cached text tokens are stale once weights may change
         return super().train(mode)
 
+    def _apply(self, fn, *args, **kwargs):
+        self._text_cache.clear()  # .to(device / dtype): cached tokens would stay behind
+        return super()._apply(fn, *args, **kwargs)
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self._text_cache.clear()  # new weights, new tokens
+        return super()._load_from_state_dict(*args, **kwargs)
+
     def encode_text(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         if self.training:
             return self.text(texts)

@@ -201,6 +201,8 @@ class AVAPolicy(nn.Module):
         """Numpy in, numpy out (openpi's BasePolicy.infer); one observation or a batch.
 
         Returns actions (chunk, A) or (B, chunk, A), reasoning_steps, exit_scores and timing (ms).
+        The next call's history assumes the caller executed the first `n_action_steps` actions; a
+        client that executes another number passes "observation.prev_action" itself.
         """
         batched = is_batched(obs, self.config)
         chunk = self._predict(check_observation(obs, self.config, batched=batched), self.config.n_action_steps)

@@ -96,13 +96,6 @@ class CalibrateConfig:
 
 
 @dataclass
-class EvalConfig:
-    episodes_per_task: int = 10
-    n_envs: int = 2
-    max_steps: int = 500
-
-
-@dataclass
 class TrainConfig:
     model: AVAConfig = field(default_factory=lambda: AVAConfig(action_head="gaussian"))
     data: DataConfig = field(default_factory=DataConfig)
@@ -111,7 +104,6 @@ class TrainConfig:
         steps=500, lr=1e-4, smoothness=0.1, u_mode="sample", lr_warmup_steps=50))
     ppo: PPOConfig = field(default_factory=PPOConfig)
     calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
     suite: str = "mt10"  # tasks for PPO rollouts and evaluation (a suite or a task name)
     out_dir: str = "runs/default"  # one folder per stage below it, plus log.jsonl
     seed: int = 0
@@ -164,6 +156,11 @@ def _flatten(d: dict, prefix: str = "") -> dict:
 
 def _coerce(value, current, key: str):
     """`--set` values arrive as strings: parse them as JSON, keep strings that are not JSON."""
+    if isinstance(value, str) and current is None:  # optional fields (paths): JSON if it parses, else the string
+        try:
+            return json.loads(value)
+        except json.JSONDecodeError:
+            return value
     if isinstance(value, str) and not isinstance(current, str):
         try:
             value = json.loads(value)
@@ -182,7 +179,7 @@ def _coerce(value, current, key: str):
 
 def _build(data: dict) -> TrainConfig:
     sections = {"model": AVAConfig, "data": DataConfig, "bc": SupervisedConfig, "warmup": SupervisedConfig,
-                "ppo": PPOConfig, "calibrate": CalibrateConfig, "eval": EvalConfig}
+                "ppo": PPOConfig, "calibrate": CalibrateConfig}
     kwargs = {k: (cls(**data[k]) if k != "calibrate" else cls(**{**data[k], "taus": tuple(data[k]["taus"])}))
               for k, cls in sections.items()}
     return TrainConfig(**kwargs, **{k: v for k, v in data.items() if k not in sections})
@@ -218,7 +215,6 @@ def _tiny() -> TrainConfig:
         ppo=PPOConfig(iterations=2, n_envs=2, rollout_steps=8, reasoning_steps=2, minibatch_size=4, epochs=2,
                       max_episode_steps=20, ckpt_every=1),
         calibrate=CalibrateConfig(steps=10, batch_size=8, max_batches=2, log_every=5),
-        eval=EvalConfig(episodes_per_task=1, n_envs=1, max_steps=20),
         suite="reach-v3",
         preset="tiny",
     )

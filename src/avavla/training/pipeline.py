@@ -60,7 +60,7 @@ def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, d
     if stage in ("bc", "warmup"):
         from avavla.training.supervised import run_supervised
 
-        return run_supervised(policy, getattr(cfg, stage), run, *data())
+        return run_supervised(policy, getattr(cfg, stage), run, *data(), num_workers=cfg.data.num_workers)
     if stage == "ppo":
         from avavla.envs import resolve_suite
         from avavla.training.ppo import run_ppo
@@ -102,7 +102,7 @@ def train(cfg: TrainConfig, stages: list[str], resume: bool = False, show_progre
 
     results, policy = {}, None
     for stage in stages:
-        run = StageRun(stage, out, logger, d, device, cfg.seed + 1000 * d.rank, show_progress)
+        run = StageRun(stage, out, logger, d, device, cfg.seed, show_progress)
         status = run.status()
         if status and status["done"]:
             policy, results[stage] = run.load_policy(), {"skipped": "done", **status.get("metrics", {})}

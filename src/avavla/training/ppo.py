@@ -188,6 +188,9 @@ def run_ppo(policy: AVAPolicy, cfg: PPOConfig, run: StageRun, tasks: list[str], 
     with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
         optimizers, params = make_optimizers(policy, cfg)
         start = run.resume(optimizers) if status else 0
+        # every rank was seeded alike for identical weights, and a resume restores rank 0's RNG:
+        # reseed so each rank (and each resumed segment) samples its own u and action noise
+        torch.manual_seed(run.rank_seed + 7919 * start)
         env_steps = int((status or {}).get("metrics", {}).get("charts/env_steps", 0))
         loss_fn = run.wrap(PPOLoss(policy, cfg))
         bc = _cycle(demos) if cfg.bc_coef > 0 else None

@@ -23,7 +23,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from avavla.policy import AVAPolicy
-from avavla.utils.io import atomic_dir
+from avavla.utils.io import atomic_dir, recover_interrupted_swap
 
 STATE_PT, STATE_JSON = "trainer_state.pt", "trainer_state.json"
 
@@ -123,8 +123,13 @@ class StageRun:
     logger: JsonlLogger
     dist: Dist = field(default_factory=Dist)
     device: str = "cpu"
-    seed: int = 0
+    seed: int = 0  # the run's base seed, the same on every rank (DistributedSampler needs that)
     show_progress: bool = True
+
+    @property
+    def rank_seed(self) -> int:
+        """A seed of this rank's own, for what must differ across ranks (exploration noise)."""
+        return self.seed + 1000 * self.dist.rank
 
     @property
     def dir(self) -> Path:
@@ -169,6 +174,7 @@ class StageRun:
 
     def status(self) -> dict | None:
         """{"step", "done", ...} of this stage's checkpoint, or None if there is none."""
+        recover_interrupted_swap(self.dir)
         path = self.dir / STATE_JSON
         return json.loads(path.read_text()) if path.exists() else None
 

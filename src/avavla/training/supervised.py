@@ -25,17 +25,26 @@ TRAINABLE = {
 }
 
 
-def batches(ds: Dataset, batch_size: int, run: StageRun, epoch0: int = 0) -> Iterator[dict]:
-    """Endless shuffled batches; each rank reads its own shard under torchrun."""
-    epoch = epoch0
-    while True:
+def batches(ds: Dataset, batch_size: int, run: StageRun, start_step: int = 0, num_workers: int = 0) -> Iterator[dict]:
+    """Endless shuffled batches, epoch e in a fixed order of (seed, e); each rank reads its own shard
+    under torchrun. start_step skips what a killed run already consumed, so a resumed run sees the
+    same batches as an uninterrupted one."""
+    def loader(epoch: int) -> DataLoader:
         if run.dist.enabled:
             sampler = DistributedSampler(ds, run.dist.world_size, run.dist.rank, shuffle=True, seed=run.seed)
             sampler.set_epoch(epoch)
         else:
             sampler = RandomSampler(ds, generator=torch.Generator().manual_seed(run.seed + epoch))
-        yield from DataLoader(ds, batch_size=batch_size, sampler=sampler, drop_last=len(ds) >= batch_size)
-        epoch += 1
+        return DataLoader(ds, batch_size=batch_size, sampler=sampler, drop_last=len(ds) >= batch_size,
+                          num_workers=num_workers)
+
+    per_epoch = len(loader(0))
+    epoch, skip = divmod(start_step, per_epoch)
+    while True:
+        for i, batch in enumerate(loader(epoch)):
+            if i >= skip:
+                yield batch
+        epoch, skip = epoch + 1, 0
 
 
 def cosine_schedule(optimizer: torch.optim.Optimizer, cfg: SupervisedConfig) -> torch.optim.lr_scheduler.LambdaLR:
@@ -75,8 +84,11 @@ def validation_loss(policy: AVAPolicy, ds: Dataset | None, cfg: SupervisedConfig
 
 
 def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, train_ds: Dataset,
-                   val_ds: Dataset | None = None) -> dict:
+                   val_ds: Dataset | None = None, num_workers: int = 0) -> dict:
     """Train `policy` in place for cfg.steps (resuming a killed run of this stage); returns last metrics."""
+    if "latent" in policy.config.history:
+        raise ValueError(f"model.history={policy.config.history} includes 'latent', but demonstrations carry no "
+                         f"previous latent z_(t-1) for Stage {run.stage!r}; train with model.history=['action']")
     params = trainable_parameters(policy, run.stage)
     frozen_pretrained(policy)
     params = [p for p in params if p.requires_grad]
@@ -86,7 +98,7 @@ def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, trai
     status = run.status()
     start = run.resume(objects) if status and not status["done"] else 0
     model = run.wrap(policy.train())
-    data = batches(train_ds, cfg.batch_size, run, epoch0=start)
+    data = batches(train_ds, cfg.batch_size, run, start_step=start, num_workers=num_workers)
     logs: dict = {}
     with run.progress(cfg.steps, initial=start) as bar:
         for step in range(start, cfg.steps):

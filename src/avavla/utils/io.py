@@ -30,6 +30,18 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
+def recover_interrupted_swap(path: str | Path) -> bool:
+    """If a kill fell between atomic_dir's two renames, put the previous complete folder back."""
+    path = Path(path)
+    if path.exists():
+        return False
+    olds = sorted(path.parent.glob(f".{path.name}.old-*"), key=lambda p: p.stat().st_mtime)
+    if not olds:
+        return False
+    os.replace(olds[-1], path)
+    return True
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
     """Yield a temporary sibling folder; on success it replaces `path` (an old `path` is removed).
