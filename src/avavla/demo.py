@@ -18,11 +18,11 @@ from pathlib import Path
 from avavla.training.config import TrainConfig
 from avavla.utils.io import atomic_write_text
 
-# Stage budgets sized for ~15 minutes on 2 CPU cores (see docs/results.md for the measured times).
+# Stage budgets sized for ~10 minutes on 2 quiet CPU cores (docs/results.md has the measured times).
 DEMO_SETS = {
-    "bc.steps": 600, "bc.ckpt_every": 200, "warmup.steps": 150, "warmup.ckpt_every": 150,
-    "ppo.iterations": 3, "ppo.n_envs": 2, "ppo.rollout_steps": 32, "ppo.minibatch_size": 16,
-    "ppo.max_episode_steps": 150, "calibrate.steps": 150, "calibrate.max_batches": 8,
+    "bc.steps": 2000, "bc.ckpt_every": 250, "warmup.steps": 300, "warmup.ckpt_every": 150,
+    "ppo.iterations": 10, "ppo.n_envs": 4, "ppo.rollout_steps": 64, "ppo.minibatch_size": 64,
+    "ppo.max_episode_steps": 200, "calibrate.steps": 300, "calibrate.max_batches": 10,
     "data.val_fraction": 0.2,
 }
 TINY_SETS = {  # a smoke run for tests: every stage for a few steps
@@ -34,9 +34,9 @@ TINY_SETS = {  # a smoke run for tests: every stage for a few steps
 
 @dataclass
 class DemoConfig:
-    tasks: str = "button-press-topdown-v3,drawer-close-v3,handle-press-v3"  # suite or comma list
-    episodes_per_task: int = 20  # expert demonstrations per task
-    eval_episodes: int = 5  # evaluation episodes per task (held-out seeds)
+    tasks: str = "button-press-topdown-v3,drawer-close-v3,handle-press-v3,door-open-v3,window-open-v3"  # suite or list
+    episodes_per_task: int = 30  # expert demonstrations per task
+    eval_episodes: int = 10  # evaluation episodes per task (held-out seeds)
     eval_max_steps: int = 300  # env steps per evaluation episode
     out: str = "runs/demo"  # data, checkpoints and logs
     report: str = "reports/demo"  # report.md + report.json
