@@ -14,8 +14,7 @@ if __name__ == "__main__":
     cfg = TrainConfig.preset_config("tiny").override({
         "data.root": data_root, "out_dir": str(out), "model.image_size": 32, "model.cnn_channels": [8, 16],
         "bc.steps": 4, "warmup.steps": 3, "bc.ckpt_every": 2})
-    # in-memory policy after the stages: reload what rank 0 saved and compare with this rank's copy
-    results = train(cfg, ["bc", "warmup"], show_progress=False)
+    train(cfg, ["bc", "warmup"], show_progress=False)
     from avavla.policy import AVAPolicy
 
     rank = dist.get_rank()

@@ -5,11 +5,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 import torch
 
 from avavla.data import make_synthetic_dataset
-from avavla.training.run import JsonlLogger, StageRun, init_distributed
 
 
 def test_two_process_ddp_keeps_ranks_identical(tmp_path):
@@ -65,8 +63,6 @@ ds = DemoDataset(data, chunk_size=cfg.model.chunk_size)
 run = StageRun("bc", out / "run", JsonlLogger(out / "log.jsonl", d.is_main), d, "cpu", seed=0, show_progress=False)
 first = next(batches(ds, 8, run))
 torch.save(first["observation.state"], out / f"batch{d.rank}.pt")
-if d.is_main:
-    ref = AVAPolicy(cfg.model, stats=load_stats(data))
 seed_everything(100)
 init = AVAPolicy(cfg.model, stats=load_stats(data)).state_dict()
 if d.is_main:

@@ -1,7 +1,6 @@
 """Stages 1-2 on a synthetic dataset: learning, freezing, checkpoints, kill + resume, the CLI."""
 
 import json
-import os
 import signal
 import subprocess
 import sys

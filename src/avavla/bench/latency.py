@@ -91,9 +91,8 @@ def _encode_synced(policy: AVAPolicy, validated: dict) -> None:
 def _infer_scheduled(policy: AVAPolicy, obs: dict, depth: int) -> dict:
     """policy.infer's path with the exit depth forced; the gate still runs every iteration."""
     validated = check_observation(obs, policy.config, batched=False)
-    ctx, result, _ = policy.reason(validated, exit_at=torch.full((1,), depth))
-    actions = policy.normalizer.unaction(policy.model.act(result.z, ctx).mean.float())
-    return {"actions": actions[0].cpu().numpy(), "reasoning_steps": result.steps[0].item()}
+    policy._predict(validated, policy.config.n_action_steps, exit_at=torch.full((1,), depth))
+    return {"reasoning_steps": policy.last_info["reasoning_steps"][0].item()}
 
 
 def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int = 0) -> dict:

@@ -24,7 +24,7 @@ from torch import nn
 
 from avavla.config import AVAConfig
 from avavla.model.ava import AVAModel, ReasoningContext, ReasoningResult
-from avavla.policy.inputs import check_observation, check_vector, is_batched
+from avavla.policy.inputs import check_observation, is_batched
 from avavla.policy.normalize import Normalizer
 from avavla.utils.io import atomic_dir
 
@@ -157,9 +157,10 @@ class AVAPolicy(nn.Module):
         return ctx, result, {"encode_ms": 1e3 * (t1 - t0), "reason_ms": 1e3 * (t2 - t1)}
 
     @torch.inference_mode()
-    def _predict(self, obs: dict, n_executed: int) -> torch.Tensor:
+    def _predict(self, obs: dict, n_executed: int, exit_at: torch.Tensor | None = None) -> torch.Tensor:
+        """exit_at forces per-sample exit depths (benchmarks on an uncalibrated gate)."""
         t0 = time.perf_counter()
-        ctx, result, timing = self.reason(obs)
+        ctx, result, timing = self.reason(obs, exit_at=exit_at)
         t1 = time.perf_counter()
         with self._autocast():
             chunk = self.normalizer.unaction(self.model.act(result.z, ctx).mean.float())  # (B, H, A)

@@ -11,7 +11,14 @@ from pathlib import Path
 
 from avavla.policy import AVAPolicy
 from avavla.training.config import STAGES, TrainConfig
-from avavla.training.run import JsonlLogger, StageRun, init_distributed, rank_device, seed_everything
+from avavla.training.run import (
+    JsonlLogger,
+    StageRun,
+    init_distributed,
+    rank_device,
+    seed_everything,
+)
+from avavla.training.supervised import batches, run_supervised
 from avavla.utils.names import lookup
 
 
@@ -58,18 +65,14 @@ def _initial_policy(cfg: TrainConfig, stage: str, out: Path, device: str) -> AVA
 
 def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, data) -> dict:
     if stage in ("bc", "warmup"):
-        from avavla.training.supervised import run_supervised
-
         return run_supervised(policy, getattr(cfg, stage), run, *data(), num_workers=cfg.data.num_workers)
     if stage == "ppo":
         from avavla.envs import resolve_suite
         from avavla.training.ppo import run_ppo
-        from avavla.training.supervised import batches
 
         demos = batches(data()[0], cfg.bc.batch_size, run) if cfg.ppo.bc_coef > 0 else None
         return run_ppo(policy, cfg.ppo, run, resolve_suite(cfg.suite), demos=demos)
     from avavla.training.calibrate import run_calibrate
-    from avavla.training.supervised import batches
 
     train_ds, val_ds = data()
     if val_ds is None:  # the risk guarantee holds only on data the gate was not trained on

@@ -105,9 +105,9 @@ class JsonlLogger:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with self.path.open("a") as f:
             f.write(json.dumps(row) + "\n")
-        for k, v in metrics.items():
-            if isinstance(v, (int, float)):
-                if self.tb is not None:
+        if self.tb is not None:
+            for k, v in metrics.items():
+                if isinstance(v, (int, float)):
                     self.tb.add_scalar(f"{stage}/{k}", v, step)
         if self.wandb is not None:
             self.wandb.log({f"{stage}/{k}": v for k, v in metrics.items()}, step=step)
