@@ -72,6 +72,7 @@ class AVAConfig:
     device: str = "cpu"  # "cpu", "cuda", "cuda:1", ...
     dtype: str = "float32"  # parameter dtype; autocast_bf16 adds bf16 autocast on CUDA
     autocast_bf16: bool = True  # bf16 autocast for inference/training on CUDA (ignored on CPU)
+    fused_inference: bool = True  # inference iterations as fused bare ops (model/fused.py); False: nn.Modules
     preset_name: str = "small"  # preset this config was built from (informational)
 
     def __post_init__(self) -> None:

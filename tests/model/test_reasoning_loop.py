@@ -84,11 +84,11 @@ def test_on_exit_reports_each_sample_once_at_its_depth(policy, obs):
     exit_at = torch.tensor([2, 2, 7, 1, 5, 3])
     seen = {}
 
-    def on_exit(rows, z, ctx):
+    def on_exit(rows, z, actions):
         for row in rows.tolist():
             assert row not in seen
             seen[row] = z.shape[0]
-        assert ctx.obs.tokens.shape[0] == z.shape[0]
+        assert actions.shape == (z.shape[0], policy.config.chunk_size, policy.config.action_dim)
 
     run(policy, obs, exit_at=exit_at, on_exit=on_exit)
     assert sorted(seen) == list(range(B))

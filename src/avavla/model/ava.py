@@ -9,7 +9,6 @@ One control step (DESIGN.md section 1):
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -20,12 +19,13 @@ from avavla.model.action_head import ActionHead, ActionOutput
 from avavla.model.attention import KV
 from avavla.model.critic import Critic
 from avavla.model.encoder import EncodedObs, MultimodalEncoder
-from avavla.model.exit_gate import ExitGate, exit_now
+from avavla.model.early_exit import ExitRecord, ModuleIteration, OnExit, ReasoningResult, run_dynamic, run_synchronous
+from avavla.model.exit_gate import ExitGate
+from avavla.model.fused import FusedReasoner
 from avavla.model.reasoning_policy import ReasoningPolicy, gaussian_entropy, gaussian_log_prob
 from avavla.model.transition import Transition
 
 U_MODES = ("mean", "sample", "zero")
-OnExit = Callable[[torch.Tensor, torch.Tensor, "ReasoningContext"], None]
 
 
 @dataclass
@@ -36,8 +36,16 @@ class ReasoningContext:
     bias: torch.Tensor  # (B, 1, 1, N)
     policy_kv: list[KV]
     transition_kv: KV
+    kv: torch.Tensor | None = None  # (B, N, S) buffer the KVs view into (fused projection), else None
+    donated: bool = False  # given to a reason(donate=True), whose compactions reordered kv in place
+
+    def check_usable(self) -> None:
+        if self.donated:
+            raise ValueError("this ReasoningContext was donated to reason(donate=True), which reordered its "
+                             "keys/values; encode the observation again to reason on it")
 
     def select(self, idx: torch.Tensor) -> ReasoningContext:
+        self.check_usable()
         return ReasoningContext(self.obs.select(idx), self.bias.index_select(0, idx),
                                 [kv.select(idx) for kv in self.policy_kv], self.transition_kv.select(idx))
 
@@ -59,28 +67,39 @@ class StepOut:
         return gaussian_entropy(self.u_log_std)
 
 
-@dataclass
-class ReasoningResult:
-    z: torch.Tensor  # (B, Dz) the latent each sample exited with
-    steps: torch.Tensor  # (B,) long, iterations each sample ran
-    exit_scores: torch.Tensor  # (B, max_steps) g_omega after each iteration, nan where not run
-
-
 class AVAModel(nn.Module):
     def __init__(self, cfg: AVAConfig):
         super().__init__()
         self.cfg = cfg
         self.encoder = MultimodalEncoder(cfg)
-        self.init = nn.Sequential(nn.Linear(cfg.d_model, cfg.latent_dim), nn.GELU(), nn.Linear(cfg.latent_dim, cfg.latent_dim))
+        self.init = nn.Sequential(nn.Linear(cfg.d_model, cfg.latent_dim), nn.GELU(approximate="tanh"),
+                                  nn.Linear(cfg.latent_dim, cfg.latent_dim))  # tanh GELU: see transition.py
         self.reasoning_policy = ReasoningPolicy(cfg)
         self.transition = Transition(cfg)
         self.exit_gate = ExitGate(cfg)
         self.action_head = ActionHead(cfg)
         self.critic = Critic(cfg)
+        self._fused = FusedReasoner(self)  # prepared inference weights, rebuilt when parameters change
+        self.register_load_state_dict_post_hook(lambda module, keys: module._fused.invalidate())
+
+    def train(self, mode: bool = True):
+        self._fused.invalidate()
+        return super().train(mode)
+
+    def _apply(self, fn, *args, **kwargs):
+        self._fused.invalidate()  # .to(device / dtype) may give parameters new storage or new objects
+        return super()._apply(fn, *args, **kwargs)
 
     def context(self, obs: EncodedObs) -> ReasoningContext:
+        """Project o~'s keys/values for every attention layer once (one fused matmul without grad)."""
+        if self._fuse():
+            kv, views = self._fused.refresh().project(obs.tokens)
+            return ReasoningContext(obs, obs.attn_bias, views[:-1], views[-1], kv)
         return ReasoningContext(obs, obs.attn_bias, self.reasoning_policy.project(obs.tokens),
                                 self.transition.project(obs.tokens))
+
+    def _fuse(self) -> bool:
+        return self.cfg.fused_inference and not torch.is_grad_enabled()
 
     def init_latent(self, ctx: ReasoningContext) -> torch.Tensor:
         return self.init(ctx.obs.pooled)  # (B, Dz)
@@ -88,6 +107,7 @@ class AVAModel(nn.Module):
     def step(self, z: torch.Tensor, ctx: ReasoningContext, u_mode: str = "mean", u: torch.Tensor | None = None,
              generator: torch.Generator | None = None) -> StepOut:
         """One reasoning iteration. `u` given: evaluate that update (PPO); else choose by u_mode."""
+        ctx.check_usable()
         if u is None and u_mode == "zero":  # Stage 1: pi_phi is silent, skip its forward pass
             u = z.new_zeros(z.shape[0], self.cfg.update_dim)
             dz = self.transition(z, u, ctx.transition_kv, ctx.bias)
@@ -118,8 +138,19 @@ class AVAModel(nn.Module):
     def act(self, z: torch.Tensor, ctx: ReasoningContext) -> ActionOutput:
         return self.action_head(z, ctx.obs.pooled)
 
+    def decode(self, z: torch.Tensor, ctx: ReasoningContext) -> torch.Tensor:
+        """The action head's deterministic chunk (B, H, A) in normalised space (fused without autograd)."""
+        it = self._iteration()
+        return it.act(z, it.context(ctx))
+
+    def _iteration(self) -> FusedReasoner | ModuleIteration:
+        if self._fuse():
+            return self._fused.refresh()
+        return ModuleIteration(self)
+
     def reason(self, ctx: ReasoningContext, tau: float, min_steps: int, max_steps: int, dynamic: bool = True,
-               exit_at: torch.Tensor | None = None, on_exit: OnExit | None = None) -> ReasoningResult:
+               exit_at: torch.Tensor | None = None, on_exit: OnExit | None = None,
+               donate: bool = False) -> ReasoningResult:
         """Inference loop with per-sample early exit (mean u).
 
         dynamic=True compacts the batch as samples exit, so each iteration costs only the samples
@@ -127,48 +158,20 @@ class AVAModel(nn.Module):
         slowest sample exits; each sample keeps the latent it exited with), the baseline of the
         paper's "Inference Optimization". exit_at (B,) forces each sample's exit depth while the gate
         is still evaluated, so benchmarks can fix an exit distribution on an untrained model.
-        on_exit(rows, z, ctx) is called as samples exit (dynamic mode), so their actions can be
-        decoded and sent at once while the rest keep reasoning (per-sample latency).
+        on_exit(rows, z, actions): with dynamic=True the samples that exit are decoded at once and
+        reported while the rest keep reasoning (the paper's "immediately proceed to action
+        generation"; a server can answer them early); synchronous mode decodes and reports the
+        whole batch once at the end. Without grad the iteration runs fused (model/fused.py); the
+        loops are in model/early_exit.py.
+        donate=True hands ctx's key/value buffer to the loop (JAX's buffer donation): compaction
+        reorders it in place instead of keeping undo copies of the rows it overwrites. Later
+        reasoning on ctx raises; decoding from it (`decode`) still works. Callers that encode
+        for this one call (AVAPolicy, servers) donate.
         """
-        z = self.init_latent(ctx)
-        B = z.shape[0]
-        exit_at = None if exit_at is None else exit_at.to(z.device)
-        final, steps = torch.empty_like(z), torch.zeros(B, dtype=torch.long, device=z.device)
-        active = torch.arange(B, device=z.device)  # original batch index of each sample still reasoning
-        trace = []  # (rows, scores) per iteration, written into a table once at the end
-
-        def exits(score: torch.Tensor, rows: torch.Tensor, k: int) -> torch.Tensor:
-            if exit_at is None:
-                return exit_now(score, k, tau, min_steps, max_steps)
-            return (exit_at[rows] <= k + 1) | (k + 1 >= max_steps)
-
-        for k in range(max_steps):
-            z = self.step(z, ctx).z
-            score = self.exit_gate(z)  # (B_active,) dynamic, (B,) synchronous
-            if dynamic:
-                done = exits(score, active, k)
-                trace.append((active, score))
-                if done.any():
-                    final[active[done]], steps[active[done]] = z[done], k + 1
-                    if on_exit is not None:
-                        idx = done.nonzero().squeeze(1)
-                        on_exit(active[idx], z[idx], ctx.select(idx))
-                    keep = (~done).nonzero().squeeze(1)
-                    if keep.numel() == 0:
-                        break
-                    active, z, ctx = active[keep], z[keep], ctx.select(keep)
-            else:
-                running = steps == 0
-                done = exits(score, active, k) & running
-                trace.append((active[running], score[running]))
-                final[done], steps[done] = z[done], k + 1
-                if not (steps == 0).any():
-                    break
-        return ReasoningResult(final, steps, self._score_table(trace, B, max_steps, z.device))
-
-    @staticmethod
-    def _score_table(trace: list, B: int, max_steps: int, device) -> torch.Tensor:
-        scores = torch.full((B, max_steps), float("nan"), device=device)
-        for k, (rows, score) in enumerate(trace):
-            scores[rows, k] = score.float()
-        return scores
+        ctx.check_usable()
+        it = self._iteration()
+        c = it.context(ctx, donate=donate and dynamic)
+        ctx.donated = donate and dynamic and ctx.kv is not None and it is self._fused
+        z = it.init_latent(ctx)
+        record = ExitRecord(z, max_steps, tau, min_steps, exit_at)
+        return (run_dynamic if dynamic else run_synchronous)(it, c, z, record, on_exit)

@@ -4,6 +4,8 @@ ctx is z's cross-attention read of o~ (keys/values cached per control step). The
 is h - z; scaling it by the u-controlled gate alpha(u) in (0, 1) makes z_{k+1} an interpolation
 between z and the GRU proposal, so the update action sets how much of each unit moves (paper
 appendix "State Transition Function"). Using h itself as dz would let ||z|| grow with K.
+alpha's GELU is the tanh form: erf is not vectorised for small CPU tensors (8 us against 1 us
+per call at the small size, paid every iteration).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ class Transition(nn.Module):
         heads = cfg.reasoning_heads if Dz % cfg.reasoning_heads == 0 else 1
         self.attn = CachedCrossAttention(Dz, cfg.d_model, heads)
         self.gru = nn.GRUCell(Dz + cfg.update_dim, Dz)
-        self.alpha = nn.Sequential(nn.Linear(cfg.update_dim, Dz), nn.GELU(), nn.Linear(Dz, Dz))
+        self.alpha = nn.Sequential(nn.Linear(cfg.update_dim, Dz), nn.GELU(approximate="tanh"), nn.Linear(Dz, Dz))
 
     def project(self, tokens: torch.Tensor) -> KV:
         return self.attn.project(tokens)

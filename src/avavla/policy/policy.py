@@ -151,7 +151,8 @@ class AVAPolicy(nn.Module):
             ctx = self.encode(obs, carried=True)
             sync()
             t1 = time.perf_counter()
-            result = self.model.reason(ctx, self.tau, self.min_steps, self.max_steps, dynamic=dynamic, exit_at=exit_at)
+            result = self.model.reason(ctx, self.tau, self.min_steps, self.max_steps, dynamic=dynamic, exit_at=exit_at,
+                                       donate=True)  # ctx was encoded for this call
             sync()
         t2 = time.perf_counter()
         return ctx, result, {"encode_ms": 1e3 * (t1 - t0), "reason_ms": 1e3 * (t2 - t1)}
@@ -163,7 +164,7 @@ class AVAPolicy(nn.Module):
         ctx, result, timing = self.reason(obs, exit_at=exit_at)
         t1 = time.perf_counter()
         with self._autocast():
-            chunk = self.normalizer.unaction(self.model.act(result.z, ctx).mean.float())  # (B, H, A)
+            chunk = self.normalizer.unaction(self.model.decode(result.z, ctx).float())  # (B, H, A)
         if self.device.type == "cuda":
             torch.cuda.synchronize()
         timing["head_ms"] = 1e3 * (time.perf_counter() - t1)

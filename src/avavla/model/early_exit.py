@@ -1,0 +1,182 @@
+"""The inference reasoning loop with per-sample early exit: synchronous and dynamic batching.
+
+Both loops take an *iteration* object: `FusedReasoner` (model/fused.py, no autograd) or
+`ModuleIteration` below (the nn.Modules, autograd-capable). Per iteration they pay for the step,
+the gate, one comparison and one device sync (the exit test needs it); everything else that
+only builds the result (latents, depths, the score table) is recorded as Python lists and
+assembled once at the end, after the last sample left.
+
+Dynamic batching keeps the rows still reasoning a prefix of the per-row buffers: when samples
+exit they are decoded at once (`on_exit`) and the live rows past the new length move into the
+slots the exited rows left before it, so a compaction copies a few rows, not every row that stays.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from avavla.model.exit_gate import exit_now
+
+
+OnExit = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]  # (rows, z, actions)
+
+
+@dataclass
+class ReasoningResult:
+    z: torch.Tensor  # (B, Dz) the latent each sample exited with
+    steps: torch.Tensor  # (B,) long, iterations each sample ran
+    exit_scores: torch.Tensor  # (B, max_steps) g_omega after each iteration, nan where not run
+
+
+class ExitRecord:
+    """The exit rule of one loop and what it recorded, assembled into a ReasoningResult at the end."""
+
+    def __init__(self, z0: torch.Tensor, max_steps: int, tau: float, min_steps: int, forced: torch.Tensor | None):
+        self.B, self.device, self.dtype, self.Dz = z0.shape[0], z0.device, z0.dtype, z0.shape[1]
+        self.max_steps, self.tau, self.min_steps = max_steps, tau, min_steps
+        self.forced = None if forced is None else [int(f) for f in forced.tolist()]
+        self.steps = [0] * self.B
+        self.exited: list[tuple[list[int] | None, torch.Tensor]] = []  # (batch rows or None = all, z)
+        self.score_log: list[tuple[list[int] | None, torch.Tensor]] = []  # per iteration
+
+    def exits(self, score: torch.Tensor, forced: list[int] | None, k: int) -> list[bool]:
+        """Which rows stop after iteration k (0-based): the gate's rule, or the forced depths.
+
+        Forced depths (benchmarks on an uncalibrated gate) still pay for the gate's test, so a
+        scheduled run costs what a gated one does.
+        """
+        flags = exit_now(score, k, self.tau, self.min_steps, self.max_steps).tolist()
+        if forced is None or k + 1 >= self.max_steps:
+            return flags
+        return [f <= k + 1 for f in forced]
+
+    def result(self) -> ReasoningResult:
+        final = torch.empty(self.B, self.Dz, dtype=self.dtype, device=self.device)
+        for rows, z in self.exited:
+            if rows is None:
+                final = z
+            else:
+                final.index_copy_(0, torch.tensor(rows, device=self.device), z)
+        scores = torch.full((self.B, self.max_steps), float("nan"), device=self.device)
+        for k, (rows, score) in enumerate(self.score_log):
+            if rows is None:
+                scores[:, k] = score
+            else:
+                scores[torch.tensor(rows, device=self.device), k] = score
+        return ReasoningResult(final, torch.tensor(self.steps, device=self.device), scores)
+
+
+def run_synchronous(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | None) -> ReasoningResult:
+    """The whole batch runs until its slowest sample exits; each sample keeps the latent it exited with."""
+    pre, B = it.pre(z), z.shape[0]
+    history, running = [], B
+    for k in range(rec.max_steps):
+        z, pre = it.step(z, pre, c)
+        score = it.gate(z, pre).float()
+        history.append(z)
+        flags = rec.exits(score, rec.forced, k)
+        for i, f in enumerate(flags):
+            if f and not rec.steps[i]:
+                rec.steps[i] = k + 1
+                running -= 1
+        rec.score_log.append((None, score))
+        if running == 0:
+            break
+    depth = torch.tensor(rec.steps, device=z.device)
+    final = torch.stack(history, 1)[torch.arange(B, device=z.device), depth - 1]  # (B, Dz)
+    rec.exited.append((None, final))
+    result = rec.result()
+    result.exit_scores = result.exit_scores.masked_fill(
+        torch.arange(rec.max_steps, device=z.device)[None] >= depth[:, None], float("nan"))
+    if on_exit is not None:
+        on_exit(torch.arange(B, device=z.device), final, it.act(final, c))
+    return result
+
+
+def run_dynamic(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | None) -> ReasoningResult:
+    """Exited samples are decoded at once and leave the batch; the rest go on with fewer rows."""
+    try:
+        return _dynamic(it, c, z, rec, on_exit)
+    finally:
+        it.restore(c)  # the caller's keys/values back in their order, even if on_exit raised
+
+
+def _dynamic(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | None) -> ReasoningResult:
+    device = z.device
+    pre, forced = it.pre(z), rec.forced
+    active = list(range(z.shape[0]))  # batch index of each row still reasoning
+    for k in range(rec.max_steps):
+        z, pre = it.step(z, pre, c)
+        score = it.gate(z, pre).float()
+        flags = rec.exits(score, forced, k)
+        n = len(flags)
+        rec.score_log.append((None if n == rec.B else active, score))
+        gone = [i for i in range(n) if flags[i]]
+        if not gone:
+            continue
+        for i in gone:
+            rec.steps[active[i]] = k + 1
+        if len(gone) == n:  # every row left: nothing to select
+            rec.exited.append((None if n == rec.B else active, z))
+            if on_exit is not None:
+                on_exit(torch.tensor(active, device=device), z, it.act(z, c))
+            break
+        # perm: the live rows first (those at or past n_keep fill the exited slots before it), then
+        # the exited rows
+        n_keep = n - len(gone)
+        dst = [i for i in gone if i < n_keep]
+        src = [i for i in range(n_keep, n) if not flags[i]]
+        order = list(range(n_keep))
+        for d, s in zip(dst, src, strict=True):
+            order[d] = s
+        rows = [active[i] for i in gone]
+        packed = torch.tensor(order + gone + rows, device=device)  # one host-to-device copy for all indices
+        perm, rows_t = packed[:n], packed[n:]
+        z, z_out, c_out, pending = it.split(c, z, perm, n_keep)
+        rec.exited.append((rows, z_out))
+        if on_exit is not None:  # the exited rows' actions go out before the rest is compacted
+            on_exit(rows_t, z_out, it.act(z_out, c_out))
+        keep = perm[:n_keep]  # dst (a prefix of the sorted `gone`) follows it in perm
+        c, pre = it.compact(c, pending, pre, keep, perm[n_keep : n_keep + len(dst)], dst, src)
+        active = [active[i] for i in order]
+        forced = None if forced is None else [forced[i] for i in order]
+    return rec.result()
+
+
+class ModuleIteration:
+    """The reference iteration through the nn.Modules (autograd-capable), FusedReasoner's interface."""
+
+    def __init__(self, model):
+        self.model = model
+
+    def context(self, ctx, donate: bool = False):
+        return ctx
+
+    def init_latent(self, ctx) -> torch.Tensor:
+        return self.model.init_latent(ctx)
+
+    def pre(self, z: torch.Tensor) -> None:
+        return None
+
+    def step(self, z: torch.Tensor, pre: None, ctx) -> tuple[torch.Tensor, None]:
+        return self.model.step(z, ctx).z, None
+
+    def gate(self, z: torch.Tensor, pre: None) -> torch.Tensor:
+        return self.model.exit_gate(z)
+
+    def act(self, z: torch.Tensor, ctx) -> torch.Tensor:
+        return self.model.act(z, ctx).mean
+
+    def split(self, ctx, z: torch.Tensor, perm: torch.Tensor, n_keep: int) -> tuple:
+        gone = perm[n_keep:]
+        return z.index_select(0, perm[:n_keep]), z.index_select(0, gone), ctx.select(gone), None
+
+    def compact(self, ctx, pending: None, pre: None, keep: torch.Tensor, dst_t: torch.Tensor, dst: list[int],
+                src: list[int]) -> tuple:
+        return ctx.select(keep), None
+
+    def restore(self, ctx) -> None:
+        pass  # selections copy; the caller's context is never changed
