@@ -95,6 +95,16 @@ def _infer_scheduled(policy: AVAPolicy, obs: dict, depth: int) -> dict:
     return {"reasoning_steps": policy.last_info["reasoning_steps"][0].item()}
 
 
+def spread_depths(batch: int, max_depth: int, seed: int = 0) -> np.ndarray:
+    """Exit depths spread evenly over 1..max_depth (each depth batch/max_depth times, +-1), shuffled.
+
+    An even spread rather than a random draw: with 32 samples a draw's mean depth wanders by
+    +-0.5 around 5.5, and the figure with it.
+    """
+    depths = 1 + (np.arange(batch) * max_depth) // batch
+    return np.random.default_rng(seed).permutation(depths)
+
+
 def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int = 0) -> dict:
     """Per-sample latency (observation in -> that sample's action out) at batch `batch`.
 
@@ -105,7 +115,7 @@ def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int 
     cfg = policy.config
     policy.reset()  # a new stream of observations with another batch size
     obs = check_observation(fake_obs(cfg, batch), cfg, batched=True)
-    exit_at = torch.as_tensor(np.random.default_rng(seed).integers(1, 11, size=batch))  # spread over 1..10
+    exit_at = torch.as_tensor(spread_depths(batch, 10, seed))
     sync = torch.cuda.synchronize if policy.device.type == "cuda" else (lambda: None)
     # per-sample latency from the observation (end to end) and from the end of encoding (reasoning
     # stage, the part dynamic batching changes; the encoder pass is the same batch-32 pass in both)
@@ -115,26 +125,22 @@ def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int 
         mode = "dynamic" if dynamic else "synchronous"
 
         def fn():
-            t0 = time.perf_counter()
-            done_at = torch.zeros(batch, dtype=torch.float64)
+            stamps = []  # (rows, time): kept as Python objects so timing adds no tensor op per exit
 
-            def on_exit(rows, z, ctx):
-                policy.model.act(z, ctx)
+            def on_exit(rows, z, actions):  # actions decoded: dynamic per exit group, synchronous at the end
                 sync()
-                done_at[rows.cpu()] = time.perf_counter()
+                stamps.append((rows, time.perf_counter()))
 
+            t0 = time.perf_counter()
             with policy._autocast():
                 ctx = policy.encode(obs, carried=True)
                 sync()
                 t_enc = time.perf_counter()
-                result = policy.model.reason(ctx, 2.0, 1, 10, dynamic=dynamic, exit_at=exit_at,
-                                             on_exit=on_exit if dynamic else None)
-                if not dynamic:
-                    policy.model.act(result.z, ctx)
-                    sync()
-                    done_at[:] = time.perf_counter()
-            lat[f"{mode}_e2e"].append(1e3 * (done_at.mean().item() - t0))
-            lat[f"{mode}_reasoning"].append(1e3 * (done_at.mean().item() - t_enc))
+                policy.model.reason(ctx, 2.0, 1, 10, dynamic=dynamic, exit_at=exit_at, on_exit=on_exit,
+                                    donate=True)  # encoded for this call, as AVAPolicy does
+            done_at = sum(len(rows) * t for rows, t in stamps) / sum(len(rows) for rows, _ in stamps)
+            lat[f"{mode}_e2e"].append(1e3 * (done_at - t0))
+            lat[f"{mode}_reasoning"].append(1e3 * (done_at - t_enc))
         return fn
 
     with torch.inference_mode():
@@ -142,9 +148,14 @@ def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int 
     rows = {k: _summary(v[-n:]) for k, v in lat.items()}
     for m in ("dynamic", "synchronous"):
         rows[f"{m}_e2e"]["makespan_mean_ms"] = float(np.mean(makespan[m]))
-    red = {s: 1.0 - rows[f"dynamic_{s}"]["mean_ms"] / rows[f"synchronous_{s}"]["mean_ms"] for s in ("e2e", "reasoning")}
+    # each call gives one mean per-sample latency; the ratio compares the medians over calls (robust
+    # to the odd slow call on a shared machine), the means over calls are reported beside it
+    red = {f"{s}{tag}": 1.0 - rows[f"dynamic_{s}"][key] / rows[f"synchronous_{s}"][key]
+           for s in ("e2e", "reasoning") for tag, key in (("", "p50_ms"), ("_from_means", "mean_ms"))}
     return {"batch_size": batch, "exit_depths_mean": float(exit_at.float().mean()), "rows": rows,
             "reasoning_latency_reduction": red["reasoning"], "e2e_latency_reduction": red["e2e"],
+            "reasoning_latency_reduction_from_means": red["reasoning_from_means"],
+            "e2e_latency_reduction_from_means": red["e2e_from_means"],
             "makespan_ratio": rows["dynamic_e2e"]["makespan_mean_ms"] / rows["synchronous_e2e"]["makespan_mean_ms"]}
 
 
@@ -152,11 +163,12 @@ def run_benchmark(policy: AVAPolicy, n: int = 200, warmup: int = 20, adaptive_de
                   trained_gate: bool = False, batch: int = 32) -> dict:
     policy.eval()
     b1 = bench_batch1(policy, n, warmup, adaptive_depth, trained_gate)
-    b32 = bench_batch32(policy, max(n // 4, 10), max(warmup // 4, 3), batch)
+    b32 = bench_batch32(policy, max(n // 2, 10), max(warmup // 2, 3), batch)
     r = b1["rows"]
-    ratios = {"adaptive_over_direct": r["adaptive"]["mean_ms"] / r["direct"]["mean_ms"],
+    # ratios of medians: one slow call (a page fault, the OS) moves a mean, not a median
+    ratios = {"adaptive_over_direct": r["adaptive"]["p50_ms"] / r["direct"]["p50_ms"],
               "iteration_over_encoder": b1["iteration_ms"] / r["encoder"]["p50_ms"],
-              **{f"fixed_{d}_over_direct": r[f"fixed_{d}"]["mean_ms"] / r["direct"]["mean_ms"] for d in (3, 5, 10)},
+              **{f"fixed_{d}_over_direct": r[f"fixed_{d}"]["p50_ms"] / r["direct"]["p50_ms"] for d in (3, 5, 10)},
               "dynamic_reduction": b32["reasoning_latency_reduction"],
               "dynamic_reduction_e2e": b32["e2e_latency_reduction"]}
     checks = {"adaptive_over_direct": ratios["adaptive_over_direct"] <= TARGETS["adaptive_over_direct_max"],
@@ -169,24 +181,24 @@ def run_benchmark(policy: AVAPolicy, n: int = 200, warmup: int = 20, adaptive_de
 
 def format_report(res: dict, command: str) -> str:
     lines = ["batch 1 (policy.infer, numpy in/out)",
-             f"{'mode':<10} {'steps':>6} {'mean ms':>8} {'p50 ms':>8} {'p90 ms':>8} {'Hz':>8} {'x direct':>9}"]
+             f"{'mode':<10} {'steps':>6} {'mean ms':>8} {'p50 ms':>8} {'p90 ms':>8} {'Hz':>8} {'p50 x direct':>13}"]
     rows = res["batch1"]["rows"]
     for name in ("direct", "fixed_3", "fixed_5", "fixed_10", "adaptive"):
         r = rows[name]
         lines.append(f"{name:<10} {r['mean_steps']:>6.2f} {r['mean_ms']:>8.3f} {r['p50_ms']:>8.3f} {r['p90_ms']:>8.3f} "
-                     f"{r['hz']:>8.1f} {r['mean_ms'] / rows['direct']['mean_ms']:>9.3f}")
+                     f"{r['hz']:>8.1f} {r['p50_ms'] / rows['direct']['p50_ms']:>13.3f}")
     lines.append(f"encoder pass p50 {rows['encoder']['p50_ms']:.3f} ms; one reasoning iteration "
                  f"{res['batch1']['iteration_ms']:.3f} ms = {res['ratios']['iteration_over_encoder']:.2f}x encoder")
     lines.append(f"adaptive exit source: {res['batch1']['exit_source']}")
     b = res["batch32"]
-    lines.append(f"\nbatch {b['batch_size']} (exit depths uniform over 1..10, mean {b['exit_depths_mean']:.1f})")
+    lines.append(f"\nbatch {b['batch_size']} (exit depths spread evenly over 1..10, mean {b['exit_depths_mean']:.1f})")
     for m in ("dynamic", "synchronous"):
         e2e, rs = b["rows"][f"{m}_e2e"], b["rows"][f"{m}_reasoning"]
-        lines.append(f"{m:<12} per-sample latency: end to end {e2e['mean_ms']:.3f} ms, reasoning stage "
-                     f"{rs['mean_ms']:.3f} ms; batch makespan {e2e['makespan_mean_ms']:.3f} ms")
+        lines.append(f"{m:<12} mean per-sample latency (median over calls): end to end {e2e['p50_ms']:.3f} ms, "
+                     f"reasoning stage {rs['p50_ms']:.3f} ms; batch makespan {e2e['makespan_mean_ms']:.3f} ms")
     lines.append(f"dynamic batching cuts mean per-sample latency by {100 * b['reasoning_latency_reduction']:.1f}% in "
-                 f"the reasoning stage, {100 * b['e2e_latency_reduction']:.1f}% end to end "
-                 f"(makespan x{b['makespan_ratio']:.2f})")
+                 f"the reasoning stage ({100 * b['reasoning_latency_reduction_from_means']:.1f}% from the means over "
+                 f"calls), {100 * b['e2e_latency_reduction']:.1f}% end to end (makespan x{b['makespan_ratio']:.2f})")
     lines.append("\ntargets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in res["meets_target"].items()))
     lines.append(f"reproduce: {command}")
     return "\n".join(lines)
