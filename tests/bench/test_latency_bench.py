@@ -12,12 +12,15 @@ def test_bench_latency_cli_writes_every_figure(tmp_path, capsys):
     assert "dynamic batching cuts" in text and "reproduce: avavla bench latency" in text
     res = json.loads(out.read_text())
     rows = res["batch1"]["rows"]
-    assert set(rows) == {"direct", "fixed_3", "fixed_5", "fixed_10", "adaptive", "encoder"}
-    for name in ("direct", "fixed_3", "fixed_5", "fixed_10", "adaptive"):
+    assert set(rows) == {"direct", "fixed_3", "fixed_5", "fixed_10", "adaptive", "direct_modules",
+                         "fixed_10_modules", "encoder"}
+    for name in ("direct", "fixed_3", "fixed_5", "fixed_10", "adaptive", "direct_modules", "fixed_10_modules"):
         assert {"mean_ms", "p50_ms", "p90_ms", "hz", "mean_steps"} <= set(rows[name])
     assert rows["adaptive"]["mean_steps"] == 2.0  # the scheduled exit of a fresh model's gate
     assert {"dynamic_e2e", "synchronous_e2e", "dynamic_reasoning", "synchronous_reasoning"} == set(res["batch32"]["rows"])
     assert set(res["ratios"]) >= {"adaptive_over_direct", "iteration_over_encoder", "dynamic_reduction"}
+    assert res["batch1"]["iteration_ms_modules"] > 0 and "fused_inference=False" in text
+    assert len(res["batch32"]["exit_depths"]) == 32
     assert set(res["meets_target"]) == {"adaptive_over_direct", "iteration_over_encoder", "dynamic_reduction"}
 
 

@@ -53,8 +53,9 @@ def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, tr
     policy.reset()
     steps_used: list[int] = []
 
-    def run(depth: int | None):
+    def run(depth: int | None, fused: bool = True):
         def fn():
+            cfg.fused_inference = fused
             if depth is None:  # adaptive
                 policy.set_exit(tau=cfg.tau, min_steps=cfg.min_steps, max_steps=cfg.max_steps)
                 if trained_gate:
@@ -65,19 +66,24 @@ def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, tr
             else:
                 policy.set_exit(tau=2.0, min_steps=depth, max_steps=depth)  # tau > 1: never exits early
                 policy.infer(obs)
+            cfg.fused_inference = True
         return fn
 
     validated = check_observation(obs, cfg, batched=False)
+    # the *_modules rows run the same calls through the nn.Modules (fused_inference=False)
     fns = {"direct": run(1), "fixed_3": run(3), "fixed_5": run(5), "fixed_10": run(10), "adaptive": run(None),
+           "direct_modules": run(1, fused=False), "fixed_10_modules": run(10, fused=False),
            "encoder": lambda: _encode_synced(policy, validated)}
     with torch.inference_mode():
         times = _interleaved(fns, n, warmup)
     rows = {k: _summary(v) for k, v in times.items()}
     rows["adaptive"]["mean_steps"] = float(np.mean(steps_used[-n:]))
-    for d, key in ((1, "direct"), (3, "fixed_3"), (5, "fixed_5"), (10, "fixed_10")):
+    for d, key in ((1, "direct"), (3, "fixed_3"), (5, "fixed_5"), (10, "fixed_10"), (1, "direct_modules"),
+                   (10, "fixed_10_modules")):
         rows[key]["mean_steps"] = float(d)
     iteration_ms = (rows["fixed_10"]["p50_ms"] - rows["direct"]["p50_ms"]) / 9
-    return {"rows": rows, "iteration_ms": iteration_ms,
+    modules_ms = (rows["fixed_10_modules"]["p50_ms"] - rows["direct_modules"]["p50_ms"]) / 9
+    return {"rows": rows, "iteration_ms": iteration_ms, "iteration_ms_modules": modules_ms,
             "exit_source": "gate" if trained_gate else f"schedule (exit at {adaptive_depth}, gate evaluated)"}
 
 
@@ -152,7 +158,8 @@ def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int 
     # to the odd slow call on a shared machine), the means over calls are reported beside it
     red = {f"{s}{tag}": 1.0 - rows[f"dynamic_{s}"][key] / rows[f"synchronous_{s}"][key]
            for s in ("e2e", "reasoning") for tag, key in (("", "p50_ms"), ("_from_means", "mean_ms"))}
-    return {"batch_size": batch, "exit_depths_mean": float(exit_at.float().mean()), "rows": rows,
+    return {"batch_size": batch, "exit_depths": exit_at.tolist(), "exit_depths_mean": float(exit_at.float().mean()),
+            "rows": rows,
             "reasoning_latency_reduction": red["reasoning"], "e2e_latency_reduction": red["e2e"],
             "reasoning_latency_reduction_from_means": red["reasoning_from_means"],
             "e2e_latency_reduction_from_means": red["e2e_from_means"],
@@ -181,14 +188,17 @@ def run_benchmark(policy: AVAPolicy, n: int = 200, warmup: int = 20, adaptive_de
 
 def format_report(res: dict, command: str) -> str:
     lines = ["batch 1 (policy.infer, numpy in/out)",
-             f"{'mode':<10} {'steps':>6} {'mean ms':>8} {'p50 ms':>8} {'p90 ms':>8} {'Hz':>8} {'p50 x direct':>13}"]
+             f"{'mode':<17} {'steps':>6} {'mean ms':>8} {'p50 ms':>8} {'p90 ms':>8} {'Hz':>8} {'p50 x direct':>13}"]
     rows = res["batch1"]["rows"]
-    for name in ("direct", "fixed_3", "fixed_5", "fixed_10", "adaptive"):
+    for name in ("direct", "fixed_3", "fixed_5", "fixed_10", "adaptive", "direct_modules", "fixed_10_modules"):
         r = rows[name]
-        lines.append(f"{name:<10} {r['mean_steps']:>6.2f} {r['mean_ms']:>8.3f} {r['p50_ms']:>8.3f} {r['p90_ms']:>8.3f} "
+        lines.append(f"{name:<17} {r['mean_steps']:>6.2f} {r['mean_ms']:>8.3f} {r['p50_ms']:>8.3f} {r['p90_ms']:>8.3f} "
                      f"{r['hz']:>8.1f} {r['p50_ms'] / rows['direct']['p50_ms']:>13.3f}")
     lines.append(f"encoder pass p50 {rows['encoder']['p50_ms']:.3f} ms; one reasoning iteration "
                  f"{res['batch1']['iteration_ms']:.3f} ms = {res['ratios']['iteration_over_encoder']:.2f}x encoder")
+    lines.append(f"the same iteration through the nn.Modules (fused_inference=False): "
+                 f"{res['batch1']['iteration_ms_modules']:.3f} ms, "
+                 f"{res['batch1']['iteration_ms_modules'] / res['batch1']['iteration_ms']:.2f}x the fused one")
     lines.append(f"adaptive exit source: {res['batch1']['exit_source']}")
     b = res["batch32"]
     lines.append(f"\nbatch {b['batch_size']} (exit depths spread evenly over 1..10, mean {b['exit_depths_mean']:.1f})")
