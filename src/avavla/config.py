@@ -117,7 +117,7 @@ class AVAConfig:
     def preset(cls, name: str = "small", **overrides) -> AVAConfig:
         """A named preset with field overrides: AVAConfig.preset("paper", device="cuda")."""
         base = lookup("preset", name, PRESETS)
-        return cls(**{**base, "preset_name": name, **overrides})
+        return cls.from_dict({**base, "preset_name": name, **overrides})  # unknown fields: nearest-name error
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

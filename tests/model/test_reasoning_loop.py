@@ -97,3 +97,8 @@ def test_on_exit_reports_each_sample_once_at_its_depth(policy, obs):
 def test_scheduled_exit_beyond_max_steps_still_stops_at_max(policy, obs):
     _, r = run(policy, obs, exit_at=torch.full((B,), 99), max_steps=5)
     assert r.steps.tolist() == [5] * B
+
+
+def test_exit_at_of_the_wrong_length_is_refused(policy, obs):
+    with pytest.raises(ValueError, match="exit_at has 2 entries; expected one exit depth per sample"):
+        run(policy, obs, exit_at=torch.tensor([1, 2]))

@@ -67,6 +67,8 @@ def test_bad_training_batch(policy):
 def test_config_errors_name_the_values():
     with pytest.raises(ValueError, match=r"unknown preset 'smal'; did you mean 'small'"):
         AVAConfig.preset("smal")
+    with pytest.raises(ValueError, match=r"unknown config field 'fused_inferance'; did you mean 'fused_inference'"):
+        AVAConfig.preset("small", fused_inferance=False)
     with pytest.raises(ValueError, match=r"n_action_steps=10 > chunk_size=8"):
         AVAConfig(n_action_steps=10, chunk_size=8)
     with pytest.raises(ValueError, match=r"unknown vision backbone 'hf-siglp'; did you mean 'hf-siglip'"):

@@ -20,7 +20,6 @@ import torch
 
 from avavla.model.exit_gate import exit_now
 
-
 OnExit = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]  # (rows, z, actions)
 
 
@@ -37,7 +36,9 @@ class ExitRecord:
     def __init__(self, z0: torch.Tensor, max_steps: int, tau: float, min_steps: int, forced: torch.Tensor | None):
         self.B, self.device, self.dtype, self.Dz = z0.shape[0], z0.device, z0.dtype, z0.shape[1]
         self.max_steps, self.tau, self.min_steps = max_steps, tau, min_steps
-        self.forced = None if forced is None else [int(f) for f in forced.tolist()]
+        self.forced = None if forced is None else [int(f) for f in torch.as_tensor(forced).flatten().tolist()]
+        if self.forced is not None and len(self.forced) != self.B:
+            raise ValueError(f"exit_at has {len(self.forced)} entries; expected one exit depth per sample ({self.B})")
         self.steps = [0] * self.B
         self.exited: list[tuple[list[int] | None, torch.Tensor]] = []  # (batch rows or None = all, z)
         self.score_log: list[tuple[list[int] | None, torch.Tensor]] = []  # per iteration
