@@ -45,13 +45,13 @@ class DemoConfig:
     sets: dict = field(default_factory=lambda: dict(DEMO_SETS))  # training overrides
 
 
-def collect_data(cfg: DemoConfig, root: Path, image_size: int, cameras: tuple[str, ...]) -> Path:
+def collect_data(cfg: DemoConfig, root: Path, image_size: int, cameras: tuple[str, ...], progress: bool = True) -> Path:
     from avavla.data.collect import CollectConfig, collect
 
     if (root / "meta" / "info.json").exists():
         return root
     return collect(CollectConfig(suite=cfg.tasks, episodes_per_task=cfg.episodes_per_task, out=str(root),
-                                 workers=cfg.workers, image_size=image_size, cameras=cameras))
+                                 workers=cfg.workers, image_size=image_size, cameras=cameras, progress=progress))
 
 
 def evaluate_checkpoint(path: Path, cfg: DemoConfig, out: Path, fixed_depth: bool = False) -> dict:
@@ -104,7 +104,7 @@ def run_demo(cfg: DemoConfig, progress: bool = True) -> dict:
     train_cfg = TrainConfig.preset_config(cfg.preset).override(
         {**cfg.sets, "data.root": str(out / "data"), "out_dir": str(out), "suite": cfg.tasks})
     t0 = time.time()
-    collect_data(cfg, out / "data", train_cfg.model.image_size, train_cfg.model.cameras)
+    collect_data(cfg, out / "data", train_cfg.model.image_size, train_cfg.model.cameras, progress)
     seconds["collect"] = time.time() - t0
     for stage in ("bc", "warmup", "ppo", "calibrate"):
         t0 = time.time()

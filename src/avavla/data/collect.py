@@ -30,7 +30,7 @@ FPS = 80  # metaworld: frame_skip 5 x timestep 0.0025 s; MetaWorldEnv.metadata["
 
 @dataclass
 class CollectConfig:
-    """What `avavla collect` records; everything but `out`, `workers` and `overwrite` keys a resume."""
+    """What `avavla collect` records; everything but `out`, `workers`, `overwrite` and `progress` keys a resume."""
 
     suite: str = "mt10"  # suite, difficulty group, task, or comma list (avavla.envs.resolve_suite)
     episodes_per_task: int = 50  # successful demonstrations kept per task (the MT50 protocol uses 50)
@@ -42,6 +42,7 @@ class CollectConfig:
     max_attempts: int = 3  # seeds tried per slot before the slot is given up and counted missing
     max_steps: int = 500  # expert steps before an attempt counts as failed
     overwrite: bool = False  # replace an existing complete dataset at `out`
+    progress: bool = True  # show a progress bar
 
     def __post_init__(self) -> None:
         from avavla.data.expert import SEEDS_PER_RUN
@@ -69,7 +70,7 @@ class CollectConfig:
 
     def resume_key(self) -> dict:
         """The settings a partial run must share to be resumed."""
-        skip = {"out", "workers", "overwrite"}
+        skip = {"out", "workers", "overwrite", "progress"}
         return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in skip} | {"cameras": list(self.cameras)}
 
 
@@ -164,7 +165,7 @@ def prepare_workdir(cfg: CollectConfig) -> Path | None:
 
 def _run_pending(pending: list[Slot], cfg: CollectConfig, work: Path) -> list[dict]:
     jobs = [(s, cfg, work) for s in pending]
-    bar = tqdm(total=len(jobs), desc="collect", unit="ep")
+    bar = tqdm(total=len(jobs), desc="collect", unit="ep", disable=not cfg.progress)
     results: list[dict] = []
 
     def track(result: dict) -> None:
@@ -257,10 +258,12 @@ def parse_args(argv: list[str]) -> CollectConfig:
     p.add_argument("--max-attempts", type=int, default=defaults["max_attempts"].default)
     p.add_argument("--max-steps", type=int, default=defaults["max_steps"].default)
     p.add_argument("--overwrite", action="store_true", help="replace a complete dataset at --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
     return CollectConfig(suite=a.suite, episodes_per_task=a.episodes_per_task, out=a.out, workers=a.workers,
                          image_size=a.image_size, cameras=tuple(c for c in a.cameras.split(",") if c), seed=a.seed,
-                         max_attempts=a.max_attempts, max_steps=a.max_steps, overwrite=a.overwrite)
+                         max_attempts=a.max_attempts, max_steps=a.max_steps, overwrite=a.overwrite,
+                         progress=not a.no_progress)
 
 
 def cli_main(argv: list[str]) -> int:
