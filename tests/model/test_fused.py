@@ -25,7 +25,7 @@ def _reason(policy, obs, fused, **kw):
     policy.reset()
     got = {}
 
-    def on_exit(rows, z, actions):
+    def on_exit(rows, z, actions, steps):
         got.update({int(r): a for r, a in zip(rows, actions, strict=True)})
 
     with torch.inference_mode():

@@ -80,18 +80,20 @@ def test_synchronous_gives_the_same_results(policy, obs):
     assert torch.allclose(dyn.exit_scores.nan_to_num(-1), syn.exit_scores.nan_to_num(-1), atol=1e-6)
 
 
-def test_on_exit_reports_each_sample_once_at_its_depth(policy, obs):
+@pytest.mark.parametrize("dynamic", [True, False])
+def test_on_exit_reports_each_sample_once_at_its_depth(policy, obs, dynamic):
     exit_at = torch.tensor([2, 2, 7, 1, 5, 3])
     seen = {}
 
-    def on_exit(rows, z, actions):
-        for row in rows.tolist():
+    def on_exit(rows, z, actions, steps):
+        assert len(steps) == len(rows) == z.shape[0]
+        for row, step in zip(rows.tolist(), steps, strict=True):
             assert row not in seen
-            seen[row] = z.shape[0]
+            seen[row] = step
         assert actions.shape == (z.shape[0], policy.config.chunk_size, policy.config.action_dim)
 
-    run(policy, obs, exit_at=exit_at, on_exit=on_exit)
-    assert sorted(seen) == list(range(B))
+    run(policy, obs, exit_at=exit_at, on_exit=on_exit, dynamic=dynamic)
+    assert seen == {i: int(d) for i, d in enumerate(exit_at)}
 
 
 def test_scheduled_exit_beyond_max_steps_still_stops_at_max(policy, obs):

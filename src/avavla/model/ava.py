@@ -158,7 +158,7 @@ class AVAModel(nn.Module):
         slowest sample exits; each sample keeps the latent it exited with), the baseline of the
         paper's "Inference Optimization". exit_at (B,) forces each sample's exit depth while the gate
         is still evaluated, so benchmarks can fix an exit distribution on an untrained model.
-        on_exit(rows, z, actions): with dynamic=True the samples that exit are decoded at once and
+        on_exit(rows, z, actions, steps): with dynamic=True the samples that exit are decoded at once and
         reported while the rest keep reasoning (the paper's "immediately proceed to action
         generation"; a server can answer them early); synchronous mode decodes and reports the
         whole batch once at the end. Without grad the iteration runs fused (model/fused.py); the

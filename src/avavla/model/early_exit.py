@@ -20,7 +20,9 @@ import torch
 
 from avavla.model.exit_gate import exit_now
 
-OnExit = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], None]  # (rows, z, actions)
+# on_exit(rows, z, actions, steps): batch rows (B_exit,), their latents, their decoded chunks
+# (normalised), and the iterations each ran (a list of ints)
+OnExit = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, list], None]
 
 
 @dataclass
@@ -93,7 +95,7 @@ def run_synchronous(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | N
     result.exit_scores = result.exit_scores.masked_fill(
         torch.arange(rec.max_steps, device=z.device)[None] >= depth[:, None], float("nan"))
     if on_exit is not None:
-        on_exit(torch.arange(B, device=z.device), final, it.act(final, c))
+        on_exit(torch.arange(B, device=z.device), final, it.act(final, c), list(rec.steps))
     return result
 
 
@@ -123,7 +125,7 @@ def _dynamic(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | None) ->
         if len(gone) == n:  # every row left: nothing to select
             rec.exited.append((None if n == rec.B else active, z))
             if on_exit is not None:
-                on_exit(torch.tensor(active, device=device), z, it.act(z, c))
+                on_exit(torch.tensor(active, device=device), z, it.act(z, c), [k + 1] * n)
             break
         # perm: the live rows first (those at or past n_keep fill the exited slots before it), then
         # the exited rows
@@ -139,7 +141,7 @@ def _dynamic(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | None) ->
         z, z_out, c_out, pending = it.split(c, z, perm, n_keep)
         rec.exited.append((rows, z_out))
         if on_exit is not None:  # the exited rows' actions go out before the rest is compacted
-            on_exit(rows_t, z_out, it.act(z_out, c_out))
+            on_exit(rows_t, z_out, it.act(z_out, c_out), [k + 1] * len(gone))
         keep = perm[:n_keep]  # dst (a prefix of the sorted `gone`) follows it in perm
         c, pre = it.compact(c, pending, pre, keep, perm[n_keep : n_keep + len(dst)], dst, src)
         active = [active[i] for i in order]
