@@ -18,9 +18,11 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("train",): "avavla.training.cli",
     ("collect",): "avavla.data.collect",
     ("eval",): "avavla.evaluation.cli",
+    ("serve",): "avavla.serving.server",
     ("bench", "latency"): "avavla.bench.latency",
     ("bench", "envs"): "avavla.bench.envs",
     ("bench", "loader"): "avavla.bench.loader",
+    ("bench", "serve"): "avavla.bench.serve",
 }
 
 USAGE = "usage: avavla <command> [options]\n\ncommands:\n" + "\n".join(
