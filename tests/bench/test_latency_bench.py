@@ -17,7 +17,8 @@ def test_bench_latency_cli_writes_every_figure(tmp_path, capsys):
     for name in ("direct", "fixed_3", "fixed_5", "fixed_10", "adaptive", "direct_modules", "fixed_10_modules"):
         assert {"mean_ms", "p50_ms", "p90_ms", "hz", "mean_steps"} <= set(rows[name])
     assert rows["adaptive"]["mean_steps"] == 2.0  # the scheduled exit of a fresh model's gate
-    assert {"dynamic_e2e", "synchronous_e2e", "dynamic_reasoning", "synchronous_reasoning"} == set(res["batch32"]["rows"])
+    assert set(res["batch32"]["rows"]) == {"dynamic_e2e", "synchronous_e2e", "dynamic_reasoning",
+                                           "synchronous_reasoning"}
     assert set(res["ratios"]) >= {"adaptive_over_direct", "iteration_over_encoder", "dynamic_reduction"}
     assert res["batch1"]["iteration_ms_modules"] > 0 and "fused_inference=False" in text
     assert len(res["batch32"]["exit_depths"]) == 32
