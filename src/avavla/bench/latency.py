@@ -133,7 +133,7 @@ def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int 
         def fn():
             stamps = []  # (rows, time): kept as Python objects so timing adds no tensor op per exit
 
-            def on_exit(rows, z, actions):  # actions decoded: dynamic per exit group, synchronous at the end
+            def on_exit(rows, z, actions, steps):  # actions decoded: dynamic per exit group, synchronous at the end
                 sync()
                 stamps.append((rows, time.perf_counter()))
 
