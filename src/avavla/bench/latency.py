@@ -11,15 +11,14 @@ gate is still evaluated every iteration, and the JSON says which (`exit_source`)
 from __future__ import annotations
 
 import argparse
-import json
 import platform
-import shlex
 import sys
 import time
 
 import numpy as np
 import torch
 
+from avavla.bench.report import emit
 from avavla.config import AVAConfig
 from avavla.policy import AVAPolicy
 from avavla.policy.inputs import check_observation
@@ -234,13 +233,7 @@ def cli_main(argv: list[str]) -> int:
     else:
         policy = AVAPolicy(AVAConfig.preset(args.preset, **overrides))
     res = run_benchmark(policy, args.n, args.warmup, args.adaptive_depth, trained_gate=bool(args.policy))
-    command = "avavla bench latency " + shlex.join(argv)
-    res["command"] = command
-    print(format_report(res, command))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-    return 0
+    return emit(res, "latency", argv, format_report, args.json)
 
 
 if __name__ == "__main__":

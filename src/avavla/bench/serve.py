@@ -11,7 +11,6 @@ throughput, the mean batch size and the ratios.
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import re
 import shlex
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avavla.bench.report import emit
 from avavla.config import AVAConfig
 from avavla.utils.fake import fake_obs
 
@@ -143,13 +143,7 @@ def cli_main(argv: list[str]) -> int:
     else:
         cfg, serve_args = AVAConfig.preset(args.preset), ["--preset", args.preset]
     res = run_benchmark(cfg, serve_args, args.clients, args.seconds, args.max_wait_ms)
-    command = "avavla bench serve " + shlex.join(argv)
-    res["command"] = command
-    print(format_report(res, command))
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(res, f, indent=2)
-    return 0
+    return emit(res, "serve", argv, format_report, args.json)
 
 
 if __name__ == "__main__":
