@@ -126,3 +126,29 @@ def test_dynamic_batching_leaves_the_callers_context_unchanged():
         with pytest.raises(ValueError, match="donated"):
             policy.model.reason(ctx, 2.0, 1, 8)
         assert policy.model.decode(donated.z, ctx).shape[0] == 8  # decoding reads only pooled o~
+
+
+def test_inference_mode_tensors_are_handled():
+    torch.manual_seed(0)
+    with torch.inference_mode():  # parameters without version counters
+        made_here = AVAPolicy(AVAConfig.preset("tiny")).eval()
+        assert made_here.predict_action_chunk(fake_obs(made_here.config, 2)).shape[0] == 2
+    policy = _policy()
+    obs = check_observation(fake_obs(policy.config, B, seed=8), policy.config)
+    exit_at = torch.tensor([1, 4, 2, 6, 3])
+    with torch.inference_mode():
+        ctx = policy.encode(obs, carried=True)
+        ref = policy.model.reason(ctx, 2.0, 1, 8, exit_at=exit_at)
+        ctx2 = policy.encode(obs, carried=True)
+    with torch.no_grad():  # keys/values are inference tensors: compaction must not write into them
+        got = policy.model.reason(ctx2, 2.0, 1, 8, exit_at=exit_at)
+    assert torch.allclose(got.z, ref.z, atol=1e-6, rtol=0)
+
+
+def test_reason_refuses_bad_depth_bounds():
+    policy = _policy()
+    obs = check_observation(fake_obs(policy.config, 2, seed=9), policy.config)
+    with torch.inference_mode():
+        ctx = policy.encode(obs, carried=True)
+        with pytest.raises(ValueError, match="min_steps=1, max_steps=0"):
+            policy.model.reason(ctx, 0.5, 1, 0)

@@ -73,7 +73,7 @@ def test_batched_answers_equal_one_policy_per_client(policy):
                 assert int(got["reasoning_steps"]) == int(expected[c][t]["reasoning_steps"])
                 assert got["server_timing"]["batch_size"] == 3
     assert len({int(expected[c][t]["reasoning_steps"]) for c in streams for t in range(2)}) > 1  # exits differ
-    assert batcher.batch_sizes == [3, 3]
+    assert list(batcher.batch_sizes) == [3, 3]
 
 
 def test_batcher_refuses_bad_input_in_the_callers_thread(policy):
@@ -130,3 +130,54 @@ def test_server_end_to_end(policy):
             alone = [policy.infer(_obs(cfg, 100 + c))["actions"] for _ in range(3)]
             for a, b in zip(results[c], alone, strict=True):
                 np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_stop_answers_accepted_requests_and_refuses_new_ones(policy, monkeypatch):
+    batcher = DynamicBatcher(policy, max_batch=1, max_wait_ms=0.0).start()
+    run, started = batcher._run, threading.Event()
+
+    def slow_run(batch):
+        started.set()
+        threading.Event().wait(0.3)
+        run(batch)
+
+    monkeypatch.setattr(batcher, "_run", slow_run)
+    first = batcher.submit(_obs(policy.config, 1), ClientState())
+    started.wait(10)
+    second = batcher.submit(_obs(policy.config, 2), ClientState())  # queued behind the slow batch
+    batcher.stop()
+    for f in (first, second):
+        assert f.result(timeout=10)["actions"].shape[0] == policy.config.chunk_size
+    with pytest.raises(RuntimeError, match="not running"):
+        batcher.submit(_obs(policy.config, 3), ClientState())
+
+
+def test_an_interrupted_loop_fails_every_waiting_request(policy, monkeypatch):
+    batcher = DynamicBatcher(policy, max_batch=1, max_wait_ms=0.0)
+    batcher._running = True  # accept requests as run() would, before it starts
+    running, queued = (batcher.submit(_obs(policy.config, s), ClientState()) for s in (1, 2))
+
+    def interrupted(batch):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(batcher, "_run", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        batcher.run()
+    batcher.stop()
+    for f in (running, queued):
+        with pytest.raises(RuntimeError, match="stopped"):
+            f.result(timeout=10)
+
+
+def test_client_timeout_closes_the_out_of_step_connection(policy, monkeypatch):
+    from avavla.serving.client import PolicyClient
+    from avavla.serving.server import PolicyServer
+
+    with PolicyServer(policy, port=0) as server:
+        run = server.batcher._run
+        monkeypatch.setattr(server.batcher, "_run", lambda batch: (threading.Event().wait(1.0), run(batch)))
+        client = PolicyClient(port=server.bound_port, timeout=0.3)
+        with pytest.raises(TimeoutError, match="connection is closed"):
+            client.infer(_obs(policy.config, 1))
+        with pytest.raises(Exception):  # noqa: B017 - any use of the closed connection fails
+            client.reset()

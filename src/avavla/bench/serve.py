@@ -16,6 +16,7 @@ import re
 import shlex
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -57,7 +58,8 @@ def _start_server(serve_args: list[str], max_batch: int, max_wait_ms: float) -> 
     for line in proc.stdout:
         seen.append(line)
         m = re.search(r"listening on ws://[^:]+:(\d+)", line)
-        if m:
+        if m:  # keep reading what it prints, so that a full pipe never blocks the server
+            threading.Thread(target=lambda: [None for _ in proc.stdout], daemon=True).start()
             return proc, int(m.group(1))
     proc.wait()
     raise RuntimeError(f"`{shlex.join(cmd)}` exited with {proc.returncode} before listening:\n{''.join(seen[-20:])}")

@@ -82,6 +82,10 @@ class AVAModel(nn.Module):
         self._fused = FusedReasoner(self)  # prepared inference weights, rebuilt when parameters change
         self.register_load_state_dict_post_hook(lambda module, keys: module._fused.invalidate())
 
+    def invalidate_inference_cache(self) -> None:
+        """Rebuild the fused inference weights on next use (after edits the version counter misses)."""
+        self._fused.invalidate()
+
     def train(self, mode: bool = True):
         self._fused.invalidate()
         return super().train(mode)
@@ -169,6 +173,8 @@ class AVAModel(nn.Module):
         for this one call (AVAPolicy, servers) donate.
         """
         ctx.check_usable()
+        if not 1 <= min_steps <= max_steps:
+            raise ValueError(f"need 1 <= min_steps <= max_steps, got min_steps={min_steps}, max_steps={max_steps}")
         it = self._iteration()
         c = it.context(ctx, donate=donate and dynamic)
         ctx.donated = donate and dynamic and ctx.kv is not None and it is self._fused

@@ -16,11 +16,12 @@ the same parameters, as bare ops on weights prepared once:
   computed once per control step.
 
 `FusedContext` holds the per-row tensors of the samples still reasoning and does the dynamic
-loop's compaction (model/early_exit.py). Results match the module path to float rounding
-(tests/model/test_fused.py). The prepared
-weights are rebuilt when any parameter changes (version counter, storage, dtype or device), so a
-training step, `load_state_dict` or `.to()` can never leave them stale. Training never uses this
-path: it has no autograd.
+loop's compaction (model/early_exit.py). The prepared
+weights are rebuilt when a parameter's version counter or storage changes: optimiser steps (the
+default foreach kernels), `copy_`, `load_state_dict` and `.to()` are all seen. Edits through
+`param.data` and `fused=True` optimisers do not bump the counter: call
+`AVAModel.invalidate_inference_cache()` after those. Training never uses this path: it has no
+autograd.
 """
 
 from __future__ import annotations
@@ -139,7 +140,10 @@ class FusedReasoner:
             m = self.model
             self._params = [p for part in (m.init, m.reasoning_policy, m.transition, m.exit_gate, m.action_head)
                             for p in part.parameters()]
-        key = tuple((p._version, p.data_ptr()) for p in self._params)
+        try:
+            key = tuple((p._version, p.data_ptr()) for p in self._params)
+        except RuntimeError:  # parameters created under inference_mode have no version counter
+            key = tuple(p.data_ptr() for p in self._params)
         if key != self._key:
             with torch.no_grad():
                 self._build()
@@ -215,7 +219,10 @@ class FusedReasoner:
         w, b = self.head_p
         B, N = ctx.bias.shape[0], ctx.bias.shape[-1]
         rows = torch.cat([ctx.bias.reshape(B, N), torch.addmm(b, ctx.obs.pooled, w).to(ctx.bias.dtype)], 1)
-        return FusedContext(ctx.kv, ctx.policy_kv, ctx.transition_kv, rows, N, None if donate else [])
+        kv = ctx.kv
+        if kv is not None and kv.is_inference() and not torch.is_inference_mode_enabled():
+            kv = None  # encoded under inference_mode, reasoned outside it: no in-place compaction, select copies
+        return FusedContext(kv, ctx.policy_kv, ctx.transition_kv, rows, N, None if donate else [])
 
     def split(self, fctx: FusedContext, z: torch.Tensor, perm: torch.Tensor, n_keep: int) -> tuple:
         """At an exit, rows reordered by perm (live first): (live z, exited z, exited rows' context, pending)."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
+from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 
@@ -57,8 +58,9 @@ class DynamicBatcher:
         self._queue: queue.Queue[_Request | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._running = False
+        self._lock = threading.Lock()  # submit's check-and-enqueue against stop
         self.batches = 0  # batches run, for diagnostics
-        self.batch_sizes: list[int] = []
+        self.batch_sizes: deque[int] = deque(maxlen=10_000)  # the most recent batches
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> DynamicBatcher:
@@ -81,12 +83,16 @@ class DynamicBatcher:
         self._work()
 
     def stop(self) -> None:
-        if self._running:
-            self._queue.put(None)
+        """No new requests; those accepted before are still answered by a running loop, and any the loop
+        will not reach (it was interrupted, or never ran) fail with RuntimeError."""
+        with self._lock:
+            was_running, self._running = self._running, False
+            if was_running:
+                self._queue.put(None)
         if self._thread is not None:
             self._thread.join()
             self._thread = None
-        self._running = False
+        self._drain()  # run() interrupted (Ctrl-C) leaves requests behind too
 
     def __enter__(self) -> DynamicBatcher:
         return self.start()
@@ -101,11 +107,13 @@ class DynamicBatcher:
         Bad input raises ValueError here, in the caller's thread, so one client's mistake never
         reaches the batch.
         """
-        if not self._running:
-            raise RuntimeError("DynamicBatcher is not running; call start() or run() (or use it as a context manager)")
         validated = check_observation(obs, self.policy.config, batched=False)
         future: Future = Future()
-        self._queue.put(_Request(validated, state, future))
+        with self._lock:
+            if not self._running:
+                raise RuntimeError("DynamicBatcher is not running; call start() or run() (or use it as a context "
+                                   "manager)")
+            self._queue.put(_Request(validated, state, future))
         return future
 
     def _gather(self) -> list[_Request] | None:
@@ -127,12 +135,28 @@ class DynamicBatcher:
 
     def _work(self) -> None:
         while (batch := self._gather()) is not None:
+            self._fail_on_error(batch, self._run)
+        self._drain()
+
+    def _drain(self) -> None:
+        while True:  # stopped: whatever is still queued will not run
             try:
-                self._run(batch)
-            except Exception as e:  # noqa: BLE001 - every waiting client must hear about it
-                for r in batch:
-                    if not r.future.done():
-                        r.future.set_exception(e)
+                r = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if r is not None and not r.future.done():
+                r.future.set_exception(RuntimeError("the policy server stopped before this request ran"))
+
+    @staticmethod
+    def _fail_on_error(batch: list[_Request], run) -> None:
+        try:
+            run(batch)
+        except BaseException as e:  # every waiting client must hear about it (Ctrl-C included)
+            for r in batch:
+                if not r.future.done():
+                    r.future.set_exception(e if isinstance(e, Exception) else RuntimeError("the policy server stopped"))
+            if not isinstance(e, Exception):
+                raise
 
     # ------------------------------------------------------------------ one batch
     def _stack(self, batch: list[_Request]) -> dict:

@@ -23,10 +23,16 @@ class PolicyClient:
 
     def _call(self, msg: dict) -> dict:
         self._ws.send(pack(msg))
-        reply = unpack(self._ws.recv(timeout=self.timeout))
-        if "error" in reply:
-            raise ServerError(reply["error"])
-        return reply
+        try:
+            frame = self._ws.recv(timeout=self.timeout)
+        except TimeoutError:
+            # the late answer would be read as the next call's: this connection is out of step
+            self.close()
+            raise TimeoutError(f"no answer within {self.timeout} s; the connection is closed, open a new "
+                               "PolicyClient") from None
+        if isinstance(frame, str):  # the server's error frame
+            raise ServerError(frame)
+        return unpack(frame)
 
     def infer(self, obs: dict) -> dict:
         """One observation (numpy, as for AVAPolicy.infer) -> {"actions", "reasoning_steps", "server_timing"}."""

@@ -4,8 +4,9 @@ On connect the server sends one metadata frame (model, cameras, shapes, n_action
 each binary frame from the client is an observation dict (the keys `AVAPolicy.infer` takes, one
 observation, not a batch) and the answer is {"actions": (chunk, A), "reasoning_steps",
 "server_timing": {...}}. A frame {"reset": true} starts a new episode for that connection (its
-history is per connection). Bad input is answered with {"error": "..."} and the connection stays
-open; the server outlives any client.
+history is per connection; openpi's client sends no reset, so with it open one connection per
+episode). Bad input is answered with a text frame that says what was wrong (openpi's client
+raises on text frames) and the connection stays open; the server outlives any client.
 
 Requests from all connections go through one `DynamicBatcher`, so concurrent robots share a
 batch and each gets its answer when its own sample exits the reasoning loop.
@@ -33,8 +34,9 @@ def metadata(policy: AVAPolicy) -> dict:
 
 class PolicyServer:
     def __init__(self, policy: AVAPolicy, host: str = "127.0.0.1", port: int = 8000, max_batch: int = 32,
-                 max_wait_ms: float = 2.0):
+                 max_wait_ms: float = 2.0, max_frame_mb: float = 64.0):
         self.policy, self.host, self.port = policy, host, port
+        self.max_frame = int(max_frame_mb * 2**20)  # larger frames close the connection (websockets' 1009)
         self.batcher = DynamicBatcher(policy, max_batch=max_batch, max_wait_ms=max_wait_ms)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
@@ -57,17 +59,18 @@ class PolicyServer:
                     continue
                 reply = await asyncio.wrap_future(self.batcher.submit(msg, state))
             except (ValueError, TypeError) as e:  # bad input: say so, keep serving
-                reply = {"error": f"{type(e).__name__}: {e}"}
+                reply = f"{type(e).__name__}: {e}"
             except Exception as e:  # noqa: BLE001 - a model failure is reported, the server lives
-                reply = {"error": f"internal error: {type(e).__name__}: {e}"}
-            await ws.send(pack(reply))
+                reply = f"internal error: {type(e).__name__}: {e}"
+            # errors go as a text frame (what openpi's client raises on), answers as binary msgpack
+            await ws.send(reply if isinstance(reply, str) else pack(reply))
 
     async def _serve(self) -> None:
         from websockets.asyncio.server import serve
 
         self._stop = asyncio.Event()
         self._loop = asyncio.get_running_loop()
-        async with serve(self._handle, self.host, self.port, max_size=None, compression=None) as server:
+        async with serve(self._handle, self.host, self.port, max_size=self.max_frame, compression=None) as server:
             self.bound_port = server.sockets[0].getsockname()[1]
             self._ready.set()
             await self._stop.wait()
@@ -89,6 +92,7 @@ class PolicyServer:
         try:
             self.batcher.run()
         finally:
+            self.batcher.stop()  # fail what is still queued, so that no connection handler waits forever
             self._shutdown()
 
     # ------------------------------------------------------------------ in the background (tests, notebooks)
