@@ -22,6 +22,10 @@ class KV:
     def select(self, idx: torch.Tensor) -> KV:
         return KV(self.k.index_select(0, idx), self.v.index_select(0, idx))
 
+    def prefix(self, n: int) -> KV:
+        """The first n rows, as views."""
+        return KV(self.k[:n], self.v[:n])
+
 
 class CachedCrossAttention(nn.Module):
     def __init__(self, query_dim: int, token_dim: int, n_heads: int, width: int | None = None):

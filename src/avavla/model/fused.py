@@ -107,8 +107,8 @@ class FusedContext:
                 self.undo.append((dst_t, self.kv.index_select(0, dst_t)))
             for d, s in zip(dst, src, strict=True):  # a row copy each: cheaper than index_copy_ for a few rows
                 self.kv[d].copy_(self.kv[s])
-        return FusedContext(self.kv, [KV(kv.k[:n], kv.v[:n]) for kv in self.policy_kv],
-                            KV(self.transition_kv.k[:n], self.transition_kv.v[:n]), live_rows, self.n_tokens, self.undo)
+        return FusedContext(self.kv, [kv.prefix(n) for kv in self.policy_kv], self.transition_kv.prefix(n),
+                            live_rows, self.n_tokens, self.undo)
 
     def restore(self) -> None:
         """Put the caller's key/value rows back (the undo log, newest first)."""

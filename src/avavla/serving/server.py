@@ -81,31 +81,30 @@ class PolicyServer:
         finally:
             self._ready.set()  # a failed bind must not leave start() waiting
 
-    def serve_forever(self) -> None:
-        """Serve until stop() or Ctrl-C; the model runs in the calling thread (batcher.run), the sockets in another."""
+    def _open_sockets(self, timeout: float | None) -> None:
+        """Start the event loop thread and wait until the socket is bound (port 0 picks a free one)."""
         self._thread = threading.Thread(target=self._serve_in_thread, name="avavla-server", daemon=True)
         self._thread.start()
-        self._ready.wait()
-        if self.bound_port is None:
+        if not self._ready.wait(timeout=timeout) or self.bound_port is None:
             raise RuntimeError(f"the policy server could not listen on {self.host}:{self.port}")
+
+    def serve_forever(self) -> None:
+        """Serve until stop() or Ctrl-C; the model runs in the calling thread (batcher.run), the sockets in another."""
+        self._open_sockets(timeout=None)
         print(f"avavla serve: listening on ws://{self.host}:{self.bound_port}", flush=True)
         try:
             self.batcher.run()
         finally:
-            self.batcher.stop()  # fail what is still queued, so that no connection handler waits forever
-            self._shutdown()
+            self.stop()  # fails what is still queued, so that no connection handler waits forever
 
     # ------------------------------------------------------------------ in the background (tests, notebooks)
     def start(self) -> PolicyServer:
-        """Serve from background threads; returns once the socket is bound (port 0 picks a free one).
+        """Serve from background threads; returns once the socket is bound.
 
         The model then runs in a background thread; on CPU, use `avavla serve` (or serve_forever)
         for figures that matter (see DynamicBatcher.run).
         """
-        self._thread = threading.Thread(target=self._serve_in_thread, name="avavla-server", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout=30) or self.bound_port is None:
-            raise RuntimeError(f"the policy server did not start on {self.host}:{self.port}")
+        self._open_sockets(timeout=30)
         self.batcher.start()
         return self
 
