@@ -15,6 +15,8 @@ from pathlib import Path
 from avavla.utils.names import lookup
 
 ACTION_HEADS = ("l1", "gaussian", "bins")
+VISION_POS = ("none", "learned")
+READOUTS = ("mean", "flatten")
 HISTORY_PARTS = ("action", "latent")
 # names of avavla.model.backbones' registries, checked here so a bad config fails before any build
 VISION_BACKBONES = ("cnn", "hf-siglip", "hf-dinov2", "hf-siglip-dinov2")
@@ -30,7 +32,12 @@ class AVAConfig:
     action_dim: int = 4  # env action size
     chunk_size: int = 8  # actions predicted per control step (action chunk H)
     n_action_steps: int = 4  # actions of a chunk executed before re-planning (select_action queue)
-    history: tuple[str, ...] = ("action",)  # what of h_{t-1} enters the encoder: "action", "latent"
+    # ACT's temporal ensembling in select_action: re-plan every step and execute the average of every
+    # chunk's prediction for this step, weighted exp(-m * i) with i = 0 the oldest; m here, 0 = off
+    temporal_ensemble: float = 0.0
+    # h_{t-1} parts that enter the encoder ("action", "latent"). Empty by default: the previous expert
+    # action explains 93-100% of the next one's variance, so a policy fed it copies itself (issue 8)
+    history: tuple[str, ...] = ()
 
     # --- multimodal encoder psi
     vision_backbone: str = "cnn"  # backbone registry name (see avavla.model.backbones)
@@ -41,6 +48,8 @@ class AVAConfig:
     d_model: int = 128  # token width of o~ shared by every modality
     cnn_channels: tuple[int, ...] = (32, 64, 64, 128)  # conv widths of the built-in CNN
     vision_tokens_side: int = 4  # the CNN feature map is pooled to side x side tokens per camera
+    vision_pos: str = "learned"  # "learned": an embedding per (camera, token position); "none": order-invariant
+    readout: str = "flatten"  # pooled o~ for init/head/critic: "flatten" (position-indexed linear read) or "mean"
     vocab_size: int = 4096  # hash buckets of the built-in word tokenizer
     max_text_tokens: int = 16  # instruction tokens kept (longer instructions are truncated)
     text_layers: int = 1  # transformer layers of the built-in instruction encoder
@@ -100,6 +109,12 @@ class AVAConfig:
         for part in self.history:
             if part not in HISTORY_PARTS:
                 lookup("history part", part, dict.fromkeys(HISTORY_PARTS))
+        if self.temporal_ensemble < 0:
+            raise ValueError(f"temporal_ensemble={self.temporal_ensemble} must be >= 0 (0 turns it off)")
+        if self.vision_pos not in VISION_POS:
+            lookup("vision_pos", self.vision_pos, dict.fromkeys(VISION_POS))
+        if self.readout not in READOUTS:
+            lookup("readout", self.readout, dict.fromkeys(READOUTS))
         if self.dtype not in ("float32", "bfloat16", "float16"):
             raise ValueError(f"dtype={self.dtype!r}; expected 'float32', 'bfloat16' or 'float16'")
         positive = ("image_size", "state_dim", "action_dim", "chunk_size", "n_action_steps", "d_model",
@@ -137,7 +152,9 @@ class AVAConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> AVAConfig:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """A saved config; fields it predates take the value that reproduces the model it was saved with."""
+        data = json.loads(Path(path).read_text())
+        return cls.from_dict({**LEGACY_DEFAULTS, **data} if isinstance(data, dict) else data)
 
     def with_overrides(self, overrides: dict) -> AVAConfig:
         """A copy with fields replaced (validated again)."""
@@ -149,6 +166,9 @@ class AVAConfig:
         vision = len(self.cameras) * self.vision_tokens_side**2
         return vision + self.max_text_tokens + 1 + (1 if self.history else 0)
 
+
+# Fields added after checkpoints were first written, with the behaviour those checkpoints had.
+LEGACY_DEFAULTS: dict[str, object] = {"vision_pos": "none", "readout": "mean"}
 
 PRESETS: dict[str, dict] = {
     "small": {},

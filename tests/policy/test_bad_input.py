@@ -58,10 +58,11 @@ def test_bad_training_batch(policy):
     batch["action"] = batch["action"][:, :2]
     with pytest.raises(ValueError, match=r"'action': expected float \(B, 4, 4\)"):
         policy(batch)
-    batch = fake_obs(policy.config, 2, with_action=True)
+    with_history = AVAPolicy(AVAConfig.preset("tiny", history=("action",)))
+    batch = fake_obs(with_history.config, 2, with_action=True)
     batch.pop("observation.prev_action")
     with pytest.raises(ValueError, match="missing key 'observation.prev_action'"):
-        policy(batch)
+        with_history(batch)
 
 
 def test_config_errors_name_the_values():

@@ -51,7 +51,8 @@ def test_select_action_queue_and_reset(policy):
     assert len(policy._queue) == 0 and policy._history == {}
 
 
-def test_batch_size_change_without_reset_is_an_error(policy):
+def test_batch_size_change_without_reset_is_an_error():
+    policy = AVAPolicy(AVAConfig.preset("tiny", history=("action",)), stats=STATS).eval()  # carries a_(t-1)
     policy.infer(fake_obs(policy.config, 2))
     with pytest.raises(ValueError, match="batch size changed from 2 to 3"):
         policy.infer(fake_obs(policy.config, 3))
@@ -129,3 +130,26 @@ def test_instruction_cache_is_dropped_when_weights_change():
     a.reset()
     b.reset()
     assert np.array_equal(a.infer(obs)["actions"], b.infer(obs)["actions"])
+
+
+def test_temporal_ensembling_averages_overlapping_chunks(monkeypatch):
+    """ACT's rule: the action at t is sum_i w_i * chunk_(t-i)[i] / sum w, w = exp(-m * age rank), oldest first."""
+    cfg = AVAConfig.preset("tiny", temporal_ensemble=0.5)
+    policy = AVAPolicy(cfg, stats=STATS).eval()
+    calls = []
+
+    def planned(obs, n_executed, exit_at=None):  # chunk planned at call c: row i holds 10 * c + i
+        c = len(calls)
+        calls.append(n_executed)
+        return (10.0 * c + torch.arange(cfg.chunk_size, dtype=torch.float32))[None, :, None].expand(
+            1, cfg.chunk_size, cfg.action_dim)
+
+    monkeypatch.setattr(policy, "_predict", planned)
+    obs = fake_obs(cfg, 1)
+    got = [float(policy.select_action(obs)[0, 0]) for _ in range(3)]
+    assert calls == [1, 1, 1]  # re-plans every step
+    w = torch.exp(-0.5 * torch.arange(3.0))
+    # step 2: chunk 0 (oldest) row 2 = 2, chunk 1 row 1 = 11, chunk 2 row 0 = 20
+    assert got[0] == 0.0 and abs(got[2] - float((w * torch.tensor([2.0, 11.0, 20.0])).sum() / w.sum())) < 1e-5
+    policy.reset()
+    assert float(policy.select_action(obs)[0, 0]) == 30.0  # reset forgets old chunks

@@ -69,3 +69,29 @@ def instruction_for(task: str, override: str | None = None) -> str:
             raise ValueError(f"instruction override must be a non-empty string, got {override!r}")
         return override
     return INSTRUCTIONS[canonical_task(task)]
+
+
+def _task_of_wording() -> dict[str, str]:
+    from avavla.envs.wordings import WORDINGS
+
+    if not _TASK_OF:
+        _TASK_OF.update({w: task for task, ws in WORDINGS.items() for w in ws})
+    return _TASK_OF
+
+
+_TASK_OF: dict[str, str] = {}
+
+
+def training_wordings(instruction: str) -> tuple[str, ...]:
+    """The wordings of `instruction`'s task that training may use (all but the held-out ones); () if unknown."""
+    from avavla.envs.wordings import HELDOUT, WORDINGS
+
+    task = _task_of_wording().get(instruction)
+    return WORDINGS[task][: len(WORDINGS[task]) - HELDOUT] if task else ()
+
+
+def heldout_wordings(task: str) -> tuple[str, ...]:
+    """Wordings of `task` never used in training: evaluation of instructions a policy has not seen."""
+    from avavla.envs.wordings import HELDOUT, WORDINGS
+
+    return WORDINGS[canonical_task(task)][-HELDOUT:]

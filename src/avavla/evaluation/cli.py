@@ -27,6 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "joint_friction, action_noise, observation_delay)")
     p.add_argument("--fixed-depth", type=int, help="AVA policies: run exactly this many reasoning iterations (no exit gate)")
     p.add_argument("--tau", type=float, help="AVA policies: exit threshold (default: the checkpoint's calibrated tau)")
+    p.add_argument("--wording", default="canonical", choices=("canonical", "heldout"),
+                   help="instructions: each task's canonical one, or its held-out rewordings (never trained on)")
     p.add_argument("--sync", action="store_true", help="run envs in-process (SyncVectorEnv)")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -70,7 +72,7 @@ def cli_main(argv: list[str]) -> int:
                         **env_overrides(policy, args))
     info = evaluate(policy, args.suite, args.episodes_per_task, seed=args.seed, n_envs=args.n_envs,
                     max_steps=args.max_steps, n_videos=args.n_videos, out_dir=args.out, env_cfg=env_cfg,
-                    async_=not args.sync, progress=not args.no_progress)
+                    async_=not args.sync, progress=not args.no_progress, wording=args.wording)
     summary = {"per_group": info["per_group"], "overall": info["overall"]}
     if hasattr(policy, "usage_summary"):
         summary["reasoning"] = policy.usage_summary()

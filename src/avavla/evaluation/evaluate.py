@@ -18,10 +18,14 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from avavla.envs import eval_episode_seed, resolve_suite, task_group
+from avavla.envs.instructions import heldout_wordings
 from avavla.envs.metaworld_env import IMAGE_PREFIX, EnvConfig, make_env
 from avavla.envs.vector import make_vector_env
 from avavla.evaluation.policies import PolicyRunner
+from avavla.utils.names import unknown_name_error
 from avavla.utils.threads import torch_threads as limit_threads
+
+WORDING_MODES = ("canonical", "heldout")
 
 
 class EpisodeLatch(gym.Wrapper):
@@ -61,9 +65,9 @@ class BatchResult:
     frames: dict[int, list[np.ndarray]]  # env index -> (H, W, 3) frames, for the envs recorded
 
 
-def _obs_batch(obs: dict, info: dict, runner: PolicyRunner) -> dict:
+def _obs_batch(obs: dict, info: dict, runner: PolicyRunner, instructions: list[str] | None = None) -> dict:
     batch = dict(obs)
-    batch["task"] = [str(t) for t in info["task"]]
+    batch["task"] = list(instructions) if instructions else [str(t) for t in info["task"]]
     if runner.needs_privileged:
         batch["privileged.full_state"] = np.asarray(info["privileged"]["full_state"])  # (N, 39)
         batch["privileged.task_name"] = [str(t) for t in info["task_name"]]
@@ -71,10 +75,13 @@ def _obs_batch(obs: dict, info: dict, runner: PolicyRunner) -> dict:
 
 
 def run_batch(venv: gym.vector.VectorEnv, runner: PolicyRunner, seeds: list[int], max_steps: int,
-              record: set[int] = frozenset()) -> BatchResult:
-    """Run len(seeds) <= num_envs episodes in lockstep; spare envs are masked from the start."""
+              record: set[int] = frozenset(), instructions: list[str] | None = None) -> BatchResult:
+    """Run len(seeds) <= num_envs episodes in lockstep; spare envs are masked from the start.
+    `instructions` (one per seed) replaces what the envs say the task is."""
     n = venv.num_envs
     padded = seeds + [seeds[-1]] * (n - len(seeds))
+    if instructions is not None:
+        instructions = list(instructions) + [instructions[-1]] * (n - len(instructions))
     obs, info = venv.reset(seed=padded)
     runner.reset()
     done = np.arange(n) >= len(seeds)  # (N,) finished or unused envs: their actions are ignored
@@ -84,7 +91,7 @@ def run_batch(venv: gym.vector.VectorEnv, runner: PolicyRunner, seeds: list[int]
     for _ in range(max_steps):
         if done.all():
             break
-        actions = np.clip(runner.act(_obs_batch(obs, info, runner), n), -1.0, 1.0)  # (N, 4)
+        actions = np.clip(runner.act(_obs_batch(obs, info, runner, instructions), n), -1.0, 1.0)  # (N, 4)
         actions[done] = 0.0
         obs, _, _, _, info = venv.step(actions)
         lengths[~done] += 1
@@ -127,15 +134,19 @@ def summarise(per_task: dict[str, dict]) -> tuple[dict, dict]:
 def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int = 0, n_envs: int = 2,
              max_steps: int = 500, video_dir: str | Path | None = None, n_videos: int = 0,
              out_dir: str | Path | None = None, env_cfg: EnvConfig | None = None, async_: bool = True,
-             progress: bool = True, torch_threads: int | None = 1) -> dict:
+             progress: bool = True, torch_threads: int | None = 1, wording: str = "canonical") -> dict:
     """Evaluate `policy` on every task of `suite`; returns (and writes to out_dir/eval_info.json)
     {"per_task", "per_group", "overall", "config"}.
 
     `env_cfg` is the template for every task (cameras, image size, perturbations); its task and
     max_steps are replaced. Videos of the first `n_videos` episodes (breadth-first over tasks)
     go to `video_dir`, default out_dir/videos. `torch_threads` (default 1) is torch's thread count
-    while evaluating; None leaves it alone.
+    while evaluating; None leaves it alone. wording="heldout" gives episode e of a task the
+    held-out wordings of its task in turn (`avavla.envs.wordings`: never seen in training)
+    instead of the canonical one.
     """
+    if wording not in WORDING_MODES:
+        raise unknown_name_error("wording", wording, WORDING_MODES)
     tasks = resolve_suite(suite)
     _check_args(episodes_per_task, n_envs, max_steps, n_videos)
     cfg = dataclasses.replace(env_cfg or EnvConfig(), task=tasks[0], max_steps=max_steps)
@@ -153,7 +164,7 @@ def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int
             for t_idx, task in enumerate(tasks):
                 venv.call("set_task", task)
                 per_task[task] = _eval_task(venv, runner, task, t_idx, len(tasks), episodes_per_task, seed,
-                                            max_steps, n_videos, video_dir, bar)
+                                            max_steps, n_videos, video_dir, bar, wording)
     finally:
         bar.close()
         venv.close()
@@ -161,7 +172,8 @@ def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int
     per_group, overall = summarise(per_task)
     overall["eval_s"] = time.perf_counter() - start
     config = {"suite": suite, "episodes_per_task": episodes_per_task, "seed": seed, "n_envs": n_envs,
-              "max_steps": max_steps, "policy": type(policy).__name__, "env": _cfg_json(cfg)}
+              "max_steps": max_steps, "policy": type(policy).__name__, "env": _cfg_json(cfg),
+              "wording": wording}
     info = {"per_task": per_task, "per_group": per_group, "overall": overall, "config": config}
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
@@ -169,14 +181,18 @@ def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int
     return info
 
 
-def _eval_task(venv, runner, task, t_idx, n_tasks, episodes, seed, max_steps, n_videos, video_dir, bar) -> dict:
+def _eval_task(venv, runner, task, t_idx, n_tasks, episodes, seed, max_steps, n_videos, video_dir, bar,
+               wording: str = "canonical") -> dict:
     seeds = [eval_episode_seed(seed, e) for e in range(episodes)]
+    held = heldout_wordings(task)
+    texts = [held[e % len(held)] for e in range(episodes)] if wording == "heldout" else None
     successes, lengths = [], []
     for start in range(0, episodes, venv.num_envs):
         batch = seeds[start : start + venv.num_envs]
         # Breadth-first over tasks: episode e of task t is video number e * n_tasks + t.
         record = {i for i in range(len(batch)) if (start + i) * n_tasks + t_idx < n_videos}
-        res = run_batch(venv, runner, batch, max_steps, record)
+        res = run_batch(venv, runner, batch, max_steps, record,
+                        texts[start : start + venv.num_envs] if texts else None)
         for i, frames in res.frames.items():
             outcome = "success" if res.successes[i] else "failure"
             _write_video(video_dir / f"{task}_ep{start + i:03d}_{outcome}.mp4", frames)
@@ -184,7 +200,8 @@ def _eval_task(venv, runner, task, t_idx, n_tasks, episodes, seed, max_steps, n_
         lengths += res.lengths
         bar.update(len(batch))
         bar.set_postfix(task=task, pc_success=f"{100 * np.mean(successes):.0f}")
-    return {"pc_success": 100.0 * float(np.mean(successes)), "n_episodes": episodes, "successes": successes,
+    extra = {"instructions": texts} if texts else {}
+    return {"pc_success": 100.0 * float(np.mean(successes)), "n_episodes": episodes, "successes": successes, **extra,
             "episode_lengths": lengths, "seeds": seeds, "group": task_group(task)}
 
 

@@ -1,6 +1,9 @@
 """Multimodal encoder psi: cameras, instruction, proprioception and history -> tokens o~.
 
-Computed once per control step. The instruction's tokens are cached per string in eval mode:
+Computed once per control step. Where things are must survive it (DESIGN.md section 1, issue 8):
+vision tokens carry a learned embedding of their camera and grid position, and the summary
+`pooled` that init, the action head and the critic read is a linear map of the tokens in their
+order ("flatten"), not a mean that any permutation of the image leaves unchanged ("mean"). The instruction's tokens are cached per string in eval mode:
 an instruction does not change within an episode, so a control step pays only for the images,
 the state MLP and the history projection.
 """
@@ -20,7 +23,7 @@ from avavla.model.backbones import build_text_backbone, build_vision_backbone
 class EncodedObs:
     tokens: torch.Tensor  # (B, N, D) o~
     valid: torch.Tensor  # (B, N) bool, False on padded text tokens
-    pooled: torch.Tensor  # (B, D) masked mean of tokens, the action head's and init's view of o~
+    pooled: torch.Tensor  # (B, D) summary of o~ read by init, the action head and the critic (cfg.readout)
 
     @property
     def attn_bias(self) -> torch.Tensor:
@@ -45,10 +48,17 @@ class MultimodalEncoder(nn.Module):
         self.state_mlp = nn.Sequential(nn.Linear(cfg.state_dim, D), nn.GELU(), nn.Linear(D, D))
         history_in = ("action" in cfg.history) * cfg.action_dim + ("latent" in cfg.history) * cfg.latent_dim
         self.history_proj = nn.Linear(history_in, D) if history_in else None
-        self.camera_embed = nn.Parameter(torch.zeros(len(cfg.cameras), 1, D))
+        n_vision = cfg.vision_tokens_side**2
+        positions = n_vision if cfg.vision_pos == "learned" else 1
+        self.camera_embed = nn.Parameter(torch.zeros(len(cfg.cameras), positions, D))  # (cams, side^2 or 1, D)
         self.type_embed = nn.Parameter(torch.zeros(len(self.MODALITIES), D))
         nn.init.normal_(self.camera_embed, std=0.02)
         nn.init.normal_(self.type_embed, std=0.02)
+        if cfg.readout == "flatten":  # every vision token, the state and history tokens in place, the text's mean
+            n_in = len(cfg.cameras) * n_vision + 1 + (self.history_proj is not None) + 1
+            self.readout = nn.Sequential(nn.Linear(n_in * D, D), nn.LayerNorm(D))
+        else:
+            self.readout = None
         self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def train(self, mode: bool = True):
@@ -88,6 +98,15 @@ class MultimodalEncoder(nn.Module):
         valid = torch.ones(B, N, dtype=torch.bool, device=tokens.device)
         start = sum(p.shape[1] for p in parts[: len(images)])
         valid[:, start : start + text.shape[1]] = text_valid
-        w = valid.unsqueeze(-1).to(tokens.dtype)
-        pooled = (tokens * w).sum(1) / w.sum(1)  # (B, D)
-        return EncodedObs(tokens, valid, pooled)
+        return EncodedObs(tokens, valid, self._pool(tokens, valid, parts, len(images), text_valid))
+
+    def _pool(self, tokens: torch.Tensor, valid: torch.Tensor, parts: list[torch.Tensor], n_images: int,
+              text_valid: torch.Tensor) -> torch.Tensor:
+        if self.readout is None:
+            w = valid.unsqueeze(-1).to(tokens.dtype)
+            return (tokens * w).sum(1) / w.sum(1)  # (B, D) masked mean
+        text = parts[n_images]
+        w = text_valid.unsqueeze(-1).to(text.dtype)
+        text_mean = (text * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp_min(1.0)  # (B, 1, D)
+        ordered = torch.cat([*parts[:n_images], *parts[n_images + 1 :], text_mean], dim=1)  # (B, n_in, D)
+        return self.readout(ordered.flatten(1))  # (B, D)

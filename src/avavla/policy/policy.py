@@ -54,6 +54,7 @@ class AVAPolicy(nn.Module):
     def reset(self) -> None:
         """Call at every episode start: clears the action queue and the carried history."""
         self._queue: deque[torch.Tensor] = deque()
+        self._chunks: deque[torch.Tensor] = deque(maxlen=self.config.chunk_size)  # temporal ensembling
         self._history: dict[str, torch.Tensor] = {}
 
     def set_exit(self, tau: float | None = None, min_steps: int | None = None, max_steps: int | None = None) -> None:
@@ -193,11 +194,25 @@ class AVAPolicy(nn.Module):
         return self._predict(check_observation(batch, self.config, batched=True), self.config.n_action_steps)
 
     def select_action(self, batch: dict) -> torch.Tensor:
-        """(B, action_dim): the next action from the queue, re-planning every n_action_steps."""
+        """(B, action_dim): the next action from the queue, re-planning every n_action_steps; with
+        config.temporal_ensemble > 0, re-planning every step and averaging the overlapping chunks."""
+        if self.config.temporal_ensemble > 0:
+            return self._ensembled_action(batch)
         if not self._queue:
             chunk = self.predict_action_chunk(batch)
             self._queue.extend(chunk[:, : self.config.n_action_steps].transpose(0, 1))
         return self._queue.popleft()
+
+    def _ensembled_action(self, batch: dict) -> torch.Tensor:
+        self._chunks.append(self._predict(check_observation(batch, self.config, batched=True), 1))
+        # chunk j (0 = oldest kept) was planned len - 1 - j steps ago: its row for now is that index
+        n = len(self._chunks)
+        preds = torch.stack([c[:, n - 1 - j] for j, c in enumerate(self._chunks)])  # (n, B, A)
+        w = torch.exp(-self.config.temporal_ensemble * torch.arange(n, dtype=preds.dtype))  # (n,) ACT eq.
+        action = (preds * (w / w.sum())[:, None, None]).sum(0)  # (B, A)
+        if "observation.prev_action" in self._history:
+            self._history["observation.prev_action"] = action.cpu()  # what is executed, not the newest plan
+        return action
 
     def infer(self, obs: dict) -> dict:
         """Numpy in, numpy out (openpi's BasePolicy.infer); one observation or a batch.

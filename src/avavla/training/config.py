@@ -37,12 +37,20 @@ class SupervisedConfig:
     grad_clip: float = 1.0  # global grad-norm clip
     smoothness: float = 0.0  # lambda2 on ||z_{k+1} - z_k||^2 (Stage 2: 0.1)
     u_mode: str = "zero"  # update actions: "zero" (Stage 1), "sample" or "mean" (Stage 2)
+    augment_shift: int = 4  # DrQ random shift of every image by up to +-this many pixels (0: off)
+    paraphrase: bool = True  # each sample's instruction drawn from its task's training wordings (envs/wordings.py)
+    word_dropout: float = 0.1  # probability of dropping each instruction word
+    ema_decay: float = 0.999  # EMA of the trained weights, saved as the stage's policy (0: off)
     log_every: int = 25
     ckpt_every: int = 250  # steps between resumable checkpoints
 
     def __post_init__(self):
         if self.u_mode not in ("zero", "sample", "mean"):
             lookup("u_mode", self.u_mode, dict.fromkeys(("zero", "sample", "mean")))
+        if not 0.0 <= self.ema_decay < 1.0 or not 0.0 <= self.word_dropout < 1.0 or self.augment_shift < 0:
+            raise ValueError(f"need 0 <= ema_decay < 1, 0 <= word_dropout < 1, augment_shift >= 0; got "
+                             f"ema_decay={self.ema_decay}, word_dropout={self.word_dropout}, "
+                             f"augment_shift={self.augment_shift}")
         if self.steps < 0 or self.batch_size < 1:
             raise ValueError(f"need steps >= 0 and batch_size >= 1, got steps={self.steps}, batch_size={self.batch_size}")
 

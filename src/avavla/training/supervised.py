@@ -15,6 +15,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 
 from avavla.policy import AVAPolicy
+from avavla.training.augment import augment_batch
 from avavla.training.config import SupervisedConfig
 from avavla.training.run import StageRun, clip_and_step
 
@@ -94,17 +95,21 @@ def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, trai
     params = [p for p in params if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = cosine_schedule(optimizer, cfg)
-    objects = {"optimizer": optimizer, "scheduler": scheduler}
+    model = run.wrap(policy.train())  # DDP broadcasts rank 0's weights: the EMA starts from those
+    ema = EMA(params, cfg.ema_decay)
+    objects = {"optimizer": optimizer, "scheduler": scheduler, "ema": ema}
     status = run.status()
     start = run.resume(objects) if status and not status["done"] else 0
-    model = run.wrap(policy.train())
     data = batches(train_ds, cfg.batch_size, run, start_step=start, num_workers=num_workers)
     logs: dict = {}
     with run.progress(cfg.steps, initial=start) as bar:
         for step in range(start, cfg.steps):
-            loss, logs = model(next(data), u_mode=cfg.u_mode, smoothness_weight=cfg.smoothness)
+            batch = augment_batch(next(data), cfg.augment_shift, cfg.paraphrase, cfg.word_dropout,
+                                  torch.Generator().manual_seed(run.rank_seed * 1_000_003 + step))  # resumable
+            loss, logs = model(batch, u_mode=cfg.u_mode, smoothness_weight=cfg.smoothness)
             loss.backward()
             logs["grad_norm"] = clip_and_step(optimizer, params, cfg.grad_clip, scheduler)
+            ema.update()
             logs["lr"] = scheduler.get_last_lr()[0]
             bar.update(1)
             if (step + 1) % cfg.log_every == 0 or step + 1 == cfg.steps:
@@ -112,6 +117,9 @@ def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, trai
                 run.log(step + 1, logs)
             if (step + 1) % cfg.ckpt_every == 0 and step + 1 < cfg.steps:
                 run.save(policy, step + 1, done=False, objects=objects)
+    if ema.enabled:
+        logs.update({f"raw_{k}": v for k, v in validation_loss(policy, val_ds, cfg).items()})
+        ema.copy_to_params()
     logs.update(validation_loss(policy, val_ds, cfg))
     if logs:
         run.log(cfg.steps, logs)
@@ -120,6 +128,44 @@ def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, trai
     frozen_pretrained(policy)
     run.save(policy, cfg.steps, done=True, objects=objects, metrics=logs)
     return logs
+
+
+class EMA:
+    """Exponential moving average of parameters (decay 0: disabled); checkpointed with the optimiser.
+
+    The average is what the stage saves when done (Diffusion Policy's and ACT's habit). Its decay
+    ramps up as min(decay, (1 + n) / (10 + n)) after n updates, so a short run is not left at its
+    starting weights (60 steps at 0.999 would keep 94% of the initialisation)."""
+
+    def __init__(self, params: list[torch.nn.Parameter], decay: float):
+        self.params, self.decay, self.updates = params, decay, 0
+        self.shadow = [p.detach().clone() for p in params] if decay > 0 else []
+
+    @property
+    def enabled(self) -> bool:
+        return self.decay > 0
+
+    @torch.no_grad()
+    def update(self) -> None:
+        decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        self.updates += 1
+        for s, p in zip(self.shadow, self.params):
+            s.lerp_(p.detach(), 1.0 - decay)
+
+    @torch.no_grad()
+    def copy_to_params(self) -> None:
+        for s, p in zip(self.shadow, self.params):
+            p.copy_(s)
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "updates": self.updates, "shadow": self.shadow}
+
+    def load_state_dict(self, state: dict) -> None:
+        if len(state["shadow"]) != len(self.shadow):
+            raise ValueError(f"EMA state has {len(state['shadow'])} tensors; this stage trains {len(self.shadow)}")
+        self.updates = int(state["updates"])
+        for s, saved in zip(self.shadow, state["shadow"]):
+            s.copy_(saved)
 
 
 def frozen_pretrained(policy: AVAPolicy) -> None:
