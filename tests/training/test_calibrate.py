@@ -133,8 +133,9 @@ def test_sweep_depths_match_the_inference_loop(dataset):
 
 # ---------------------------------------------------------------------------- the stage
 @torch.no_grad()
-def inference_risk(policy, batches, epsilon) -> float:
-    """P(||a_exit - a_full||_inf > epsilon) measured through policy.reason, not the sweep's code."""
+def inference_risk(policy, batches, epsilon, stride) -> float:
+    """P(||a_exit - a_full||_inf > epsilon) over the executed actions of frames `stride` steps apart,
+    measured through policy.reason, not the sweep's code."""
     from avavla.policy.inputs import check_observation
     exceeded, tau = [], policy.tau
     for batch in batches:
@@ -145,7 +146,9 @@ def inference_risk(policy, batches, epsilon) -> float:
             ctx, result, _ = policy.reason(obs)
             chunks.append(policy.model.act(result.z, ctx).mean)
         policy.set_exit(tau=tau)
-        exceeded.append((chunks[0] - chunks[1]).abs().flatten(1).amax(-1) > epsilon)
+        n = policy.config.n_action_steps
+        dev = (chunks[0][:, :n] - chunks[1][:, :n]).abs().flatten(1).amax(-1)
+        exceeded.append((dev > epsilon)[torch.as_tensor(batch["frame_index"]).flatten() % stride == 0])
     return torch.cat(exceeded).float().mean().item()
 
 
@@ -159,12 +162,13 @@ def test_run_calibrate_end_to_end(dataset, tmp_path):
     result = run_calibrate(policy, cfg, run, loader(root, train), loader(root, val))
 
     table = json.loads((run.dir / CALIBRATION_JSON).read_text())
-    assert table["tau"] == result["tau"] and len(table["sweep"]) == len(cfg.taus)
+    assert table["tau"] == result["tau"] and len(table["sweep"]) > len(cfg.taus)  # + score quantiles
+    assert set(cfg.taus) <= {r["tau"] for r in table["sweep"]}
     assert 0.0 < table["positive_rate"]["train"] < 1.0
     saved = json.loads((run.dir / "policy" / "config.json").read_text())
     assert saved["tau"] == result["tau"] == policy.tau
     assert run.status()["done"]
-    risk = inference_risk(policy, loader(root, val), cfg.risk_epsilon)
+    risk = inference_risk(policy, loader(root, val), cfg.risk_epsilon, cfg.risk_stride)
     assert risk <= cfg.risk_delta
     assert risk == pytest.approx(result["bound"]["empirical_risk"], abs=1e-6)
     logged = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
@@ -180,3 +184,38 @@ def test_finished_stage_is_loaded_not_recomputed(dataset, tmp_path):
     again = run_calibrate(fresh, cfg, stage_run(tmp_path), [], [])  # no batches: nothing is recomputed
     assert again["tau"] == first["tau"] == fresh.tau
     assert (tmp_path / "calibrate" / CALIBRATION_JSON).exists()
+
+
+def test_deviation_labels_agree_with_the_risk_event():
+    """A constructed trace: a state is labelled safe exactly when exiting there passes the risk check."""
+    from avavla.training.calibrate import DepthTrace, deviation, deviation_labels
+
+    torch.manual_seed(0)
+    N, K, H, A, n_exec, eps = 50, 4, 6, 2, 2, 0.1
+    actions = torch.randn(N, K, H, A) * 0.1
+    actions[:, :, n_exec:] += 5.0 * torch.randn(N, K, H - n_exec, A)  # never executed: must not matter
+    labels = deviation_labels(actions, n_exec, eps)
+    trace = DepthTrace(torch.zeros(N, K, 3), actions, torch.zeros(N, H, A), torch.zeros(N, H, dtype=torch.bool),
+                       torch.zeros(N, K), labels, torch.arange(N))
+    for k in range(1, K + 1):
+        exceeded = deviation(trace, torch.full((N,), k), n_exec) > eps
+        assert torch.equal(labels[:, k - 1], ~exceeded)
+    assert labels[:, -1].all() and 0 < labels[:, 0].float().mean() < 1
+
+
+def test_candidate_taus_reach_into_saturated_scores():
+    from avavla.training.calibrate import candidate_taus
+
+    scores = 1 - torch.rand(1000) * 1e-3  # every score in (0.999, 1]: the fixed grid has nothing there
+    taus = candidate_taus((0.5, 0.9), scores, 16)
+    assert {0.5, 0.9} <= set(taus) and sum(t > 0.999 for t in taus) >= 10 and taus == sorted(taus)
+    assert candidate_taus((0.5,), scores, 0) == [0.5]
+
+
+def test_risk_rows_keep_frames_a_stride_apart():
+    from avavla.training.calibrate import DepthTrace, risk_rows
+
+    frames = torch.tensor([0, 1, 7, 8, 16, 17, -1])
+    trace = DepthTrace(*(torch.zeros(7, 1) for _ in range(6)), frames)
+    assert risk_rows(trace, 8).tolist() == [0, 3, 4, 6]
+    assert risk_rows(trace, 1).tolist() == list(range(7))

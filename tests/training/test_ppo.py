@@ -13,7 +13,7 @@ from avavla.policy import AVAPolicy
 from avavla.training.config import PPOConfig, TrainConfig
 from avavla.training.gae import gae
 from avavla.training.ppo import PPOLoss, make_optimizers, ppo_update, run_ppo
-from avavla.training.ppo_rollout import Rollout, sample_step
+from avavla.training.ppo_rollout import Rollout, reasoning_rewards, sample_step
 from avavla.training.run import JsonlLogger, StageRun, frozen
 from avavla.utils.fake import fake_obs
 
@@ -57,11 +57,18 @@ def test_rollout_flattens_steps_into_one_decision_sequence():
     rollout = Rollout(obs={}, tasks=["t"], u=z(T, N, K, 2), action=z(T, N, 4, 4), log_prob=z(T, N, K + 1),
                       values=values, rewards=rewards, dones=torch.tensor([[0.0], [0.0]]),
                       n_exec=torch.tensor([[2.0], [3.0]]), last_value=torch.tensor([0.7]), reasoning_entropy=z(T, N, K))
-    adv, ret = rollout.advantages(gamma, lam)
+    discounts = torch.tensor([1.0, gamma**2, 1.0, gamma**3])[:, None]
+    adv, ret = rollout.advantages(gamma, lam, lam_within=lam)  # lambda per decision
     flat_adv, flat_ret = gae(rewards.flatten()[:, None], values.flatten()[:, None], torch.zeros(4, 1),
-                             torch.tensor([1.0, gamma**2, 1.0, gamma**3])[:, None], lam, torch.tensor([0.7]))
+                             discounts, lam, torch.tensor([0.7]))
     torch.testing.assert_close(adv.flatten(), flat_adv.flatten())
     torch.testing.assert_close(ret.flatten(), flat_ret.flatten())
+    # lambda per control step (the default): 1 from u_k to the next decision of the same step
+    adv, _ = rollout.advantages(gamma, lam)
+    per_step, _ = gae(rewards.flatten()[:, None], values.flatten()[:, None], torch.zeros(4, 1), discounts,
+                      torch.tensor([1.0, lam, 1.0, lam])[:, None], torch.tensor([0.7]))
+    torch.testing.assert_close(adv.flatten(), per_step.flatten())
+    assert not torch.allclose(adv.flatten(), flat_adv.flatten())
 
 
 # ---------------------------------------------------------------------------- a bandit with a known optimum
@@ -72,7 +79,7 @@ def bandit_rollout(policy: AVAPolicy, obs: dict, cfg: PPOConfig) -> tuple[Rollou
     """One control step per episode (N = batch, T = 1); task reward -(a - a*)^2 summed over the executed part."""
     B, E = len(obs["task"]), policy.config.n_action_steps
     policy.eval()
-    dec = sample_step(policy, obs, cfg.reasoning_steps)
+    dec = sample_step(policy, obs, cfg.reasoning_steps, cfg.rollout_actions)
     reward = -(dec.action[:, :E] - A_STAR).pow(2).sum((1, 2))  # (B,)
     rollout = Rollout.stack([obs], [dec], [reward], [torch.ones(B, dtype=torch.bool)], [torch.full((B,), E)],
                             obs["task"], torch.zeros(B), cfg)
@@ -85,7 +92,7 @@ def train_bandit(entropy_coef: float, rounds: int = 6) -> tuple[dict, dict]:
     policy = tiny_policy()
     obs = policy_obs(policy.config, 16)
     cfg = PPOConfig(reasoning_steps=2, lr_policy=3e-3, lr_critic=1e-3, epochs=2, minibatch_size=8,
-                    entropy_coef=entropy_coef, smoothness_coef=0.0)
+                    entropy_coef=entropy_coef, smoothness_coef=0.0, rollout_actions="sample")
     with frozen(policy.model.exit_gate):
         optimizers, params = make_optimizers(policy, cfg)
         loss_fn = PPOLoss(policy, cfg)
@@ -121,16 +128,70 @@ def test_entropy_penalty_shrinks_the_reasoning_policy(bandit):
 
 def test_bc_term_joins_the_loss():
     policy = tiny_policy()
-    cfg = PPOConfig(reasoning_steps=2, minibatch_size=4, bc_coef=0.5)
+    cfg = PPOConfig(reasoning_steps=2, minibatch_size=4, bc_coef=0.5, rollout_actions="sample")
     rollout, _ = bandit_rollout(policy, policy_obs(policy.config, 4), cfg)
     adv, ret = rollout.advantages(cfg.gamma, cfg.gae_lambda)
     policy.train()
     terms, stats = PPOLoss(policy, cfg)(rollout.minibatch(torch.arange(4), adv, ret),
                                         fake_obs(policy.config, 4, with_action=True))
-    assert set(terms) == {"policy", "value", "reasoning_entropy", "smoothness", "bc"}
+    assert set(terms) == {"policy", "value", "reasoning_entropy", "smoothness", "log_std_floor", "bc"}
     torch.testing.assert_close(terms["bc"], 0.5 * stats["bc_loss"])
     sum(terms.values()).backward()
     assert policy.model.action_head.trunk[0].weight.grad is not None
+
+
+def test_reasoning_decisions_earn_no_reward_by_default():
+    policy = tiny_policy()
+    dec = sample_step(policy, policy_obs(policy.config, 3), 2)
+    assert torch.equal(reasoning_rewards(dec, PPOConfig()), torch.zeros(3, 2))
+    paper = PPOConfig(reasoning_reward="paper")
+    expected = -paper.entropy_coef * dec.reasoning_entropy - paper.smoothness_coef * dec.smoothness
+    torch.testing.assert_close(reasoning_rewards(dec, paper), expected)
+    with torch.no_grad():  # the measured trap: once sigma < 0.242 the paper's reward pays for every iteration
+        policy.model.reasoning_policy.log_std.bias.fill_(-3.0)
+    narrow = sample_step(policy, policy_obs(policy.config, 3), 2)
+    assert (reasoning_rewards(narrow, paper) > 0).all()
+    assert torch.equal(reasoning_rewards(narrow, PPOConfig()), torch.zeros(3, 2))
+
+
+def test_mean_rollouts_execute_the_action_evaluation_runs():
+    """rollout_actions="mean" with a noiseless pi_phi: the rollout's chunk is predict_action_chunk's."""
+    policy = tiny_policy()
+    with torch.no_grad():
+        policy.model.reasoning_policy.log_std.bias.fill_(-30.0)
+    policy.model.reasoning_policy.log_std_range = (-30.0, 1.0)
+    obs = policy_obs(policy.config, 3)
+    policy.eval().set_exit(tau=2.0, min_steps=2, max_steps=2)
+    evaluated = policy.predict_action_chunk(obs)
+    dec = sample_step(policy, obs, 2, "mean")
+    torch.testing.assert_close(policy.normalizer.unaction(dec.action), evaluated, atol=1e-5, rtol=0)
+    assert torch.equal(dec.action_log_prob, torch.zeros_like(dec.action_log_prob))
+    sampled = sample_step(policy, obs, 2, "sample")
+    assert (policy.normalizer.unaction(sampled.action) - evaluated).abs().max() > 1e-2
+
+
+def test_chunk_log_prob_scores_only_the_executed_actions():
+    policy = tiny_policy()
+    dec = sample_step(policy, policy_obs(policy.config, 3), 2)
+    E = policy.config.n_action_steps
+    n_exec = torch.tensor([E, 1, 0])
+    lp = dec.log_prob(n_exec)
+    assert lp.shape == (3, 3)
+    torch.testing.assert_close(lp[:, -1], torch.stack([dec.action_log_prob[0].sum(), dec.action_log_prob[1, 0],
+                                                       torch.tensor(0.0)]))
+    torch.testing.assert_close(lp[:, :-1], dec.u_log_prob)
+
+
+def test_critic_only_update_leaves_the_policy_alone():
+    policy = tiny_policy()
+    cfg = PPOConfig(reasoning_steps=2, minibatch_size=4, epochs=1)
+    rollout, _ = bandit_rollout(policy, policy_obs(policy.config, 4), cfg)
+    optimizers, params = make_optimizers(policy, cfg)
+    before = {n: p.detach().clone() for n, p in policy.named_parameters()}
+    policy.train()
+    ppo_update(PPOLoss(policy, cfg), optimizers, params, rollout, cfg, critic_only=True)
+    moved = {n for n, p in policy.named_parameters() if not torch.equal(p, before[n])}
+    assert moved and all(n.startswith("model.critic.") for n in moved)
 
 
 def test_l1_head_is_refused_with_a_fix(tmp_path):

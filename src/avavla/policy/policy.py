@@ -122,7 +122,9 @@ class AVAPolicy(nn.Module):
             per_depth = torch.stack([self.model.action_head.loss(self.model.act(z, ctx), target, is_pad.to(self.device))
                                      for z in latents])  # (K, B)
             action_loss = per_depth.mean()
-            smooth = torch.stack([s.dz.float().pow(2).sum(-1) for s in steps]).mean()
+            # mean over latent units, not the sum: summed over 128 dims with lambda2 = 0.1 it started at
+            # 35x the action loss and raised held-out action error by 53% (issue 9)
+            smooth = torch.stack([s.dz.float().pow(2).mean(-1) for s in steps]).mean()
             loss = action_loss + smoothness_weight * smooth
         logs = {"loss": loss.item(), "action_loss": action_loss.item(), "final_depth_loss": per_depth[-1].mean().item(),
                 "smoothness": smooth.item()}

@@ -3,11 +3,15 @@
 1. Trace: unroll K = max_steps reasoning iterations with mean u (as inference does) and score the
    decision quality of every latent z_1..z_K: minus the action error against the demonstration,
    or the critic's value V(z_k).
-2. Label: z_k is positive (safe to exit) when `lookahead` more iterations improve quality by less
-   than `delta` (the paper's k = 3, delta = 0.05).
+2. Label: z_k is positive (safe to exit) when the actions it would execute lie within
+   risk_epsilon of the full-depth ones (label_rule "deviation", the event step 4 certifies), or,
+   with the paper's rule ("lookahead"), when `lookahead` more iterations improve quality by less
+   than `delta` (k = 3, delta = 0.05).
 3. Train g_omega alone with class-balanced BCE on (z_k, label_k); everything else stays as is.
-4. Sweep tau on held-out batches (mean exit iterations, action error at exit, risk of deviating
-   from the full-depth action) and choose tau by Learn-then-Test risk control (training/risk.py).
+4. Sweep tau (a grid plus quantiles of the held-out scores) on held-out batches (mean exit
+   iterations, action error at exit, risk that the executed actions deviate from full depth's),
+   and choose tau by Learn-then-Test risk control (training/risk.py) on held-out frames thinned
+   to one per `risk_stride` steps of an episode.
 
 The stage takes minutes, so it is not resumable mid-way: an unfinished run starts again from
 scratch, and a finished one (status done) is loaded instead of recomputed. Under torchrun every
@@ -52,6 +56,17 @@ def lookahead_labels(quality: torch.Tensor, lookahead: int = 3, delta: float = 0
     return (quality[:, ahead] - quality) < delta
 
 
+def deviation_labels(actions: torch.Tensor, n_exec: int, epsilon: float) -> torch.Tensor:
+    """(B, K, H, A) chunks decoded at depths 1..K -> (B, K) bool: the first n_exec actions of depth k
+    lie within epsilon (inf-norm) of depth K's. The label is the risk event's complement."""
+    return executed_deviation(actions, actions[:, -1:], n_exec) <= epsilon
+
+
+def executed_deviation(actions: torch.Tensor, reference: torch.Tensor, n_exec: int) -> torch.Tensor:
+    """max |a - a_ref| over the first n_exec actions of each chunk: (..., H, A) -> (...)."""
+    return (actions[..., :n_exec, :] - reference[..., :n_exec, :]).abs().flatten(-2).amax(-1)
+
+
 def action_error(pred: torch.Tensor, target: torch.Tensor, is_pad: torch.Tensor) -> torch.Tensor:
     """Masked L1 (B, ..., H, A) vs (B, H, A) -> (B, ...), normalised units, over non-padded steps."""
     keep = (~is_pad).to(pred.dtype)  # (B, H)
@@ -71,6 +86,7 @@ class DepthTrace:
     is_pad: torch.Tensor  # (N, H) bool
     quality: torch.Tensor  # (N, K) higher is better
     labels: torch.Tensor  # (N, K) bool, safe to exit at z_k
+    frame_index: torch.Tensor  # (N,) position in its episode (-1 unknown), for thinning the risk test
 
     @property
     def error(self) -> torch.Tensor:
@@ -102,8 +118,12 @@ def trace_batch(policy: AVAPolicy, batch: dict, cfg: CalibrateConfig) -> DepthTr
         actions = torch.stack([model.act(s.z, ctx).mean for s in steps], dim=1).float()  # (B, K, H, A)
         values = torch.stack([model.critic(s.z, ctx.obs.pooled) for s in steps], dim=1).float()  # (B, K)
     quality = -action_error(actions, target, is_pad) if cfg.quality == "action_error" else values
-    return DepthTrace(z.float(), actions, target, is_pad, quality,
-                      lookahead_labels(quality, cfg.lookahead, cfg.delta))
+    if cfg.label_rule == "deviation":
+        labels = deviation_labels(actions, policy.config.n_action_steps, cfg.risk_epsilon)
+    else:
+        labels = lookahead_labels(quality, cfg.lookahead, cfg.delta)
+    frames = torch.as_tensor(batch.get("frame_index", torch.full((len(z),), -1))).flatten().long()
+    return DepthTrace(z.float(), actions, target, is_pad, quality, labels, frames.to(z.device))
 
 
 def collect(policy: AVAPolicy, batches: Iterable[dict], cfg: CalibrateConfig) -> DepthTrace:
@@ -206,24 +226,42 @@ def exit_depths(scores: torch.Tensor, tau: float, min_steps: int) -> torch.Tenso
     return depth
 
 
-def deviation(trace: DepthTrace, depth: torch.Tensor) -> torch.Tensor:
-    """(N,) ||a_exit - a_full||_inf over the whole predicted chunk (normalised units).
+def deviation(trace: DepthTrace, depth: torch.Tensor, n_exec: int) -> torch.Tensor:
+    """(N,) ||a_exit - a_full||_inf over the n_exec actions that are executed (normalised units).
 
-    Both chunks are model outputs, so demo padding does not matter: every step may be executed.
+    Both chunks are model outputs, so demo padding does not matter; the rest of the chunk is
+    never executed (issue 9: counting it made the risk test refuse safe exits).
     """
     a_exit = trace.actions[torch.arange(len(depth)), depth - 1]  # (N, H, A)
-    return (a_exit - trace.actions[:, -1]).abs().flatten(1).amax(-1)
+    return executed_deviation(a_exit, trace.actions[:, -1], n_exec)
+
+
+def candidate_taus(grid: Iterable[float], scores: torch.Tensor, n_quantiles: int) -> list[float]:
+    """The grid plus n_quantiles quantiles of the scores (below 1, where exits happen), sorted, unique."""
+    taus = {float(t) for t in grid}
+    if n_quantiles and scores.numel():
+        q = torch.quantile(scores.flatten().double(), torch.linspace(0, 1, n_quantiles + 2, dtype=torch.float64)[1:-1])
+        taus |= {round(float(t), 6) for t in q if float(t) < 1.0}
+    return sorted(taus)
+
+
+def risk_rows(trace: DepthTrace, stride: int) -> torch.Tensor:
+    """Rows the risk test counts: frames at least `stride` steps apart in their episode (unknown: all)."""
+    keep = (trace.frame_index < 0) | (trace.frame_index % stride == 0)
+    return torch.nonzero(keep).flatten()
 
 
 def sweep(trace: DepthTrace, scores: torch.Tensor, taus: Iterable[float], min_steps: int,
-          epsilon: float) -> tuple[list[dict], dict[float, np.ndarray]]:
-    """Per tau: mean exit iterations, action error at exit, risk P(dev > epsilon); and the error arrays."""
+          epsilon: float, n_exec: int, stride: int = 1) -> tuple[list[dict], dict[float, np.ndarray]]:
+    """Per tau: mean exit iterations, action error at exit, risk P(dev > epsilon); and the error
+    arrays of the thinned rows the LTT test counts."""
     rows, errors = [], {}
     error = trace.error  # (N, K)
+    tested = risk_rows(trace, stride)
     for tau in taus:
         depth = exit_depths(scores, tau, min_steps)
-        exceeded = deviation(trace, depth) > epsilon
-        errors[float(tau)] = exceeded.cpu().numpy()
+        exceeded = deviation(trace, depth, n_exec) > epsilon
+        errors[float(tau)] = exceeded[tested].cpu().numpy()
         rows.append({"tau": float(tau), "mean_steps": depth.float().mean().item(),
                      "action_error": error[torch.arange(len(depth)), depth - 1].mean().item(),
                      "risk": exceeded.float().mean().item()})
@@ -244,7 +282,8 @@ def choose_tau(errors: dict[float, np.ndarray], cfg: CalibrateConfig) -> dict:
                       "p_value": None if row is None else row["p_value"],
                       "risk_upper_bound": 0.0 if row is None else bound,
                       "statement": f"with probability >= {1 - cfg.risk_confidence:g}, "
-                                   f"P(||a_exit - a_full||_inf > {cfg.risk_epsilon:g}) <= {cfg.risk_delta:g}"}}
+                                   f"P(||a_exit - a_full||_inf > {cfg.risk_epsilon:g} over the executed actions) <= {cfg.risk_delta:g}",
+                      "samples": f"held-out frames {cfg.risk_stride} env steps apart (one in {cfg.risk_stride})"}}
 
 
 def apply_tau(policy: AVAPolicy, tau: float) -> None:
@@ -259,13 +298,15 @@ def calibrate(policy: AVAPolicy, cfg: CalibrateConfig, train_batches: Iterable[d
     train = collect(policy, train_batches, cfg)
     gate_logs = train_gate(policy.model.exit_gate, train.z, train.labels, cfg, run, seed)
     val = collect(policy, val_batches, cfg)
-    rows, errors = sweep(val, gate_scores(policy.model.exit_gate, val.z), cfg.taus, policy.min_steps,
-                         cfg.risk_epsilon)
+    scores = gate_scores(policy.model.exit_gate, val.z)
+    rows, errors = sweep(val, scores, candidate_taus(cfg.taus, scores, cfg.score_quantiles), policy.min_steps,
+                         cfg.risk_epsilon, policy.config.n_action_steps, cfg.risk_stride)
     choice = choose_tau(errors, cfg)
     apply_tau(policy, choice["tau"])
     return {"tau": choice["tau"], "tau_source": choice["source"], "quality": cfg.quality,
             "positive_rate": {"train": train.labels.float().mean().item(), "val": val.labels.float().mean().item()},
-            "gate": gate_logs, "n_train": len(train.z), "n_val": len(val.z),
+            "gate": gate_logs, "n_train": len(train.z), "n_val": len(val.z), "label_rule": cfg.label_rule,
+            "n_risk_samples": len(risk_rows(val, cfg.risk_stride)), "risk_stride": cfg.risk_stride,
             "full_depth": {"mean_steps": float(policy.max_steps), "action_error": val.error[:, -1].mean().item()},
             "sweep": rows, "ltt": choice["ltt"], "bound": choice["bound"]}
 

@@ -35,7 +35,7 @@ class SupervisedConfig:
     lr_warmup_steps: int = 100  # linear warm-up (capped at steps), then cosine decay to lr * min_lr_ratio
     min_lr_ratio: float = 0.1
     grad_clip: float = 1.0  # global grad-norm clip
-    smoothness: float = 0.0  # lambda2 on ||z_{k+1} - z_k||^2 (Stage 2: 0.1)
+    smoothness: float = 0.0  # lambda2 on ||z_{k+1} - z_k||^2 / latent_dim (Stage 2: 0.1)
     u_mode: str = "zero"  # update actions: "zero" (Stage 1), "sample" or "mean" (Stage 2)
     augment_shift: int = 4  # DrQ random shift of every image by up to +-this many pixels (0: off)
     paraphrase: bool = True  # each sample's instruction drawn from its task's training wordings (envs/wordings.py)
@@ -68,39 +68,71 @@ class PPOConfig:
     clip: float = 0.2
     gamma: float = 0.99  # across control steps; 1 within one step's reasoning iterations
     gae_lambda: float = 0.95
-    entropy_coef: float = 0.01  # lambda1: the per-iteration reward is -lambda1 * H(pi_phi)
-    smoothness_coef: float = 0.1  # lambda2: the per-iteration reward is -lambda2 * ||dz||^2
+    entropy_coef: float = 0.01  # lambda1 on H(pi_phi): a loss term (default) or the paper's reward
+    smoothness_coef: float = 0.1  # lambda2 on ||dz||^2 / latent_dim: a loss term (default) or the paper's reward
+    # "none": reasoning decisions earn no reward and lambda1 / lambda2 act as loss terms (DESIGN.md section 2);
+    # "paper": r_k = -lambda1 H - lambda2 ||dz||^2 as written, which pays the policy to avoid success (issue 9)
+    reasoning_reward: str = "none"
+    log_std_floor: float = -2.0  # per-dimension floor on log sigma_u: penalty below it (denoising stops there)
+    log_std_floor_coef: float = 1.0
+    # "mean": roll out the action head's mean, the action evaluation executes, exploring through u only
+    # (DPPO / ReinFlow); "sample": sample chunks from the Gaussian head (its sigma is not fitted by BC)
+    rollout_actions: str = "mean"
     minibatch_size: int = 64  # decision sequences (control steps) per minibatch
     epochs: int = 4
     grad_clip: float = 1.0
     value_coef: float = 0.5
+    critic_warmup_iterations: int = 2  # first iterations update the critic only (it starts fresh)
+    lambda_within_step: float = 1.0  # GAE lambda between reasoning iterations of one control step
+    bootstrap_truncated: bool = True  # an episode cut by max_episode_steps bootstraps from V(last frame)
     shaped_reward: bool = False  # add the simulator's shaped reward (scaled) to the success reward
     shaped_scale: float = 0.01
     success_reward: float = 1.0
     bc_coef: float = 0.0  # optional BC term on demonstrations against collapse
-    max_episode_steps: int = 200  # env step limit during rollouts
+    max_episode_steps: int = 500  # env step limit during rollouts (the evaluation protocol's horizon)
     log_every: int = 1
     ckpt_every: int = 5
     torch_threads: int = 1  # CPU intra-op threads during Stage 3 (0: torch's default); see ppo.run_ppo
 
+    def __post_init__(self):
+        for name, options in (("reasoning_reward", ("none", "paper")), ("rollout_actions", ("mean", "sample"))):
+            if getattr(self, name) not in options:
+                lookup(f"ppo.{name}", getattr(self, name), dict.fromkeys(options))
+
 
 @dataclass
 class CalibrateConfig:
-    """Stage 4: exit-gate calibration (lookahead labels, BCE, tau sweep, risk-controlled tau)."""
+    """Stage 4: exit-gate calibration (labels, BCE, tau sweep, risk-controlled tau)."""
 
+    # "deviation": z_k is safe to exit when its executed actions lie within risk_epsilon of full
+    # depth's, the event the risk test certifies (issue 9: the paper's look-ahead labels disagreed
+    # with it on 29% of states); "lookahead": the paper's rule (lookahead / delta / quality below)
+    label_rule: str = "deviation"
     lookahead: int = 3  # k: iterations of look-ahead that define "no further improvement"
     delta: float = 0.05  # a state is positive when going on improves quality by less than this
     quality: str = "action_error"  # "action_error" against demonstrations, or "value" (critic)
     steps: int = 300  # BCE optimiser steps
     batch_size: int = 64
     lr: float = 1e-3
-    # sweep grid; LTT tests it from the top, so it reaches up to where exits are rare
+    # candidate thresholds: this grid plus `score_quantiles` quantiles of the held-out gate scores
+    # (scores saturate near 1, where a fixed grid has no points: median 0.988 at depth 4, issue 9)
     taus: tuple[float, ...] = (0.3, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
-    risk_epsilon: float = 0.1  # tolerated ||a_exit - a_full|| (normalised action units)
+    score_quantiles: int = 64
+    risk_epsilon: float = 0.1  # tolerated ||a_exit - a_full||_inf over the executed actions (normalised units)
     risk_delta: float = 0.1  # tolerated probability of exceeding epsilon
     risk_confidence: float = 0.05  # LTT error level of the binomial bound
-    max_batches: int = 20  # batches of held-out data used for labels / the sweep
+    # held-out frames of one episode are correlated: the risk test keeps only frames with
+    # frame_index % risk_stride == 0 (this many env steps apart) as its samples
+    risk_stride: int = 8
+    max_batches: int = 100  # batches for labels / the sweep, each of train and held-out (repeats are dropped)
     log_every: int = 25
+
+    def __post_init__(self):
+        if self.label_rule not in ("deviation", "lookahead"):
+            lookup("label_rule", self.label_rule, dict.fromkeys(("deviation", "lookahead")))
+        if self.risk_stride < 1 or self.score_quantiles < 0:
+            raise ValueError(f"need risk_stride >= 1 and score_quantiles >= 0, got {self.risk_stride}, "
+                             f"{self.score_quantiles}")
 
 
 @dataclass
@@ -221,7 +253,7 @@ def _tiny() -> TrainConfig:
         warmup=SupervisedConfig(steps=4, batch_size=8, lr_warmup_steps=1, smoothness=0.1, u_mode="sample",
                                 log_every=2, ckpt_every=2),
         ppo=PPOConfig(iterations=2, n_envs=2, rollout_steps=8, reasoning_steps=2, minibatch_size=4, epochs=2,
-                      max_episode_steps=20, ckpt_every=1),
+                      max_episode_steps=20, ckpt_every=1, critic_warmup_iterations=0),
         calibrate=CalibrateConfig(steps=10, batch_size=8, max_batches=2, log_every=5),
         suite="reach-v3",
         preset="tiny",

@@ -29,28 +29,38 @@ from avavla.utils.threads import torch_threads
 
 
 # ---------------------------------------------------------------------------- the loss
-def ppo_terms(new: Decisions, mb: dict, cfg: PPOConfig) -> tuple[dict, dict]:
+def ppo_terms(new: Decisions, mb: dict, cfg: PPOConfig, critic_only: bool = False) -> tuple[dict, dict]:
     """(loss terms by name, already weighted: the caller sums them; detached stats) of a minibatch.
 
-    The entropy and smoothness terms are the direct gradient of the paper's reward: r_k depends
-    on the weights through H(pi_phi(. | z_k)) and dz, which the score-function term does not see
-    (both rewards also enter GAE, for what u_k does to later iterations). Note the sign: the
+    With reasoning_reward="none" (default) the entropy and smoothness terms are the regularisers
+    of DESIGN.md section 2 and pi_phi's log sigma is held above log_std_floor; with "paper" they
+    are also the direct gradient of the paper's reward, which depends on the weights through
+    H(pi_phi(. | z_k)) and dz where the score-function term does not see it. Note the sign: the
     paper penalises pi_phi's entropy (denoising) where PPO usually adds an entropy bonus.
+    Mean-action rollouts leave the action decision out of the clipped objective (it has no
+    probability); its reward still reaches the reasoning decisions through GAE.
+    critic_only: the value loss alone (the critic's warm-up iterations).
     """
-    logratio = new.log_prob.float() - mb["log_prob"]  # (M, K+1)
+    value_loss = 0.5 * (new.values.float() - mb["returns"]).pow(2).mean()
+    if critic_only:
+        return {"value": cfg.value_coef * value_loss}, {"value_loss": value_loss.detach()}
+    decisions = slice(None, -1) if cfg.rollout_actions == "mean" else slice(None)
+    logratio = (new.log_prob(mb["n_exec"]).float() - mb["log_prob"])[:, decisions]  # (M, K+1) or (M, K)
     ratio = logratio.exp()
-    adv = mb["advantages"]
+    adv = mb["advantages"][:, decisions]
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)  # normalised per minibatch, as in CleanRL
     policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
-    value_loss = 0.5 * (new.values.float() - mb["returns"]).pow(2).mean()
     entropy = new.reasoning_entropy.float().mean()
     smoothness = new.smoothness.float().mean()
+    below_floor = torch.relu(cfg.log_std_floor - new.u_log_std.float()).pow(2).mean()
     terms = {"policy": policy_loss, "value": cfg.value_coef * value_loss,
-             "reasoning_entropy": cfg.entropy_coef * entropy, "smoothness": cfg.smoothness_coef * smoothness}
+             "reasoning_entropy": cfg.entropy_coef * entropy, "smoothness": cfg.smoothness_coef * smoothness,
+             "log_std_floor": cfg.log_std_floor_coef * below_floor}
     with torch.no_grad():
         stats = {"policy_loss": policy_loss, "value_loss": value_loss, "reasoning_entropy": entropy,
                  "smoothness": smoothness, "approx_kl": ((ratio - 1) - logratio).mean(),  # the k3 estimator
-                 "clipfrac": ((ratio - 1).abs() > cfg.clip).float().mean()}
+                 "clipfrac": ((ratio - 1).abs() > cfg.clip).float().mean(),
+                 "u_log_std": new.u_log_std.float().mean()}
     stats = {k: v.detach() for k, v in stats.items()}
     return terms, stats
 
@@ -62,14 +72,14 @@ class PPOLoss(nn.Module):
         super().__init__()
         self.policy, self.cfg = policy, cfg
 
-    def forward(self, mb: dict, bc_batch: dict | None = None) -> tuple[dict, dict]:
+    def forward(self, mb: dict, bc_batch: dict | None = None, critic_only: bool = False) -> tuple[dict, dict]:
         policy, cfg = self.policy, self.cfg
         with policy._autocast():
             ctx = policy.encode(check_observation(mb["obs"], policy.config, batched=True), carried=False)
             new = unroll_decisions(policy.model, ctx, cfg.reasoning_steps, policy.config.n_action_steps,
-                                   u=mb["u"], action=mb["action"])
-        terms, stats = ppo_terms(new, mb, cfg)
-        if bc_batch is not None:  # against collapse: the action loss on demonstrations
+                                   u=mb["u"], action=mb["action"], action_mode=cfg.rollout_actions)
+        terms, stats = ppo_terms(new, mb, cfg, critic_only)
+        if bc_batch is not None and not critic_only:  # against collapse: the action loss on demonstrations
             bc_loss = policy(bc_batch, u_mode="mean")[0]
             terms["bc"], stats["bc_loss"] = cfg.bc_coef * bc_loss, bc_loss.detach()
         return terms, stats
@@ -96,16 +106,18 @@ def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
 
 
 def ppo_update(loss_fn: nn.Module, optimizers: dict, params: dict, rollout: Rollout, cfg: PPOConfig,
-               demos: Iterator[dict] | None = None) -> dict:
-    """cfg.epochs passes over minibatches of cfg.minibatch_size control steps; mean stats by name."""
-    advantages, returns = rollout.advantages(cfg.gamma, cfg.gae_lambda)  # (T, N, K+1) each
+               demos: Iterator[dict] | None = None, critic_only: bool = False) -> dict:
+    """cfg.epochs passes over minibatches of cfg.minibatch_size control steps; mean stats by name.
+    critic_only: the critic learns, the policy does not move (warm-up of a fresh critic)."""
+    advantages, returns = rollout.advantages(cfg.gamma, cfg.gae_lambda, cfg.lambda_within_step)  # (T, N, K+1)
     stats = defaultdict(list)
+    stepping = {k: v for k, v in optimizers.items() if not critic_only or k == "critic_optimizer"}
     for _ in range(cfg.epochs):
         for idx in torch.randperm(rollout.n_steps).split(cfg.minibatch_size):
             terms, mb_stats = loss_fn(rollout.minibatch(idx, advantages, returns),
-                                      next(demos) if demos is not None else None)
+                                      next(demos) if demos is not None and not critic_only else None, critic_only)
             sum(terms.values()).backward()
-            for name, optimizer in optimizers.items():
+            for name, optimizer in stepping.items():
                 mb_stats[name.replace("optimizer", "grad_norm")] = clip_and_step(optimizer, params[name], cfg.grad_clip)
             for k, v in mb_stats.items():
                 stats[k].append(float(v))
@@ -126,14 +138,17 @@ def episode_metrics(episodes: list[dict]) -> dict:
 
 
 def train_iteration(policy: AVAPolicy, loss_fn: nn.Module, optimizers: dict, params: dict, envs: EnvRunner,
-                    cfg: PPOConfig, demos: Iterator[dict] | None, world_size: int = 1) -> tuple[dict, int]:
+                    cfg: PPOConfig, demos: Iterator[dict] | None, world_size: int = 1,
+                    critic_only: bool = False) -> tuple[dict, int]:
     """One rollout (eval mode, no grad) and one update (train mode): (metrics, env steps on this rank)."""
     t0 = time.perf_counter()
     policy.eval()
     rollout, episodes, env_steps = envs.collect(policy)
     t1 = time.perf_counter()
     policy.train()
-    metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg, demos)
+    metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg, demos, critic_only)
+    for name, optimizer in optimizers.items():
+        optimizer.zero_grad(set_to_none=True)  # a critic-only update leaves the policy's gradients behind
     t2 = time.perf_counter()
     metrics.update(episode_metrics(episodes))
     metrics.update({
@@ -141,6 +156,7 @@ def train_iteration(policy: AVAPolicy, loss_fn: nn.Module, optimizers: dict, par
         "charts/rollout_SPS": env_steps * world_size / (t1 - t0),
         "charts/mean_reasoning_iterations": float(cfg.reasoning_steps),  # fixed K: no gate in Stage 3
         "charts/reasoning_reward": float(rollout.rewards[..., :-1].mean()),
+        "charts/critic_only": float(critic_only),
     })
     if policy.config.action_head == "gaussian":
         metrics["charts/action_log_std"] = float(policy.model.action_head.log_std.detach().mean())
@@ -201,12 +217,13 @@ def run_ppo(policy: AVAPolicy, cfg: PPOConfig, run: StageRun, tasks: list[str], 
             with run.progress(cfg.iterations, initial=start) as bar:
                 for it in range(start, cfg.iterations):
                     metrics, steps = train_iteration(policy, loss_fn, optimizers, params, envs, cfg, bc,
-                                                     run.dist.world_size)
+                                                     run.dist.world_size, critic_only=it < cfg.critic_warmup_iterations)
                     env_steps += steps * run.dist.world_size
                     metrics["charts/env_steps"] = env_steps
                     step = it + 1
                     bar.update(1)
-                    bar.set_postfix(kl=f"{metrics['losses/approx_kl']:.4f}", sps=f"{metrics['charts/SPS']:.0f}")
+                    bar.set_postfix(kl=f"{metrics.get('losses/approx_kl', float('nan')):.4f}",
+                                    sps=f"{metrics['charts/SPS']:.0f}")
                     if step % cfg.log_every == 0 or step == cfg.iterations:
                         run.log(step, metrics)
                     if step % cfg.ckpt_every == 0 and step < cfg.iterations:

@@ -35,23 +35,46 @@ class Decisions:
 
     u: torch.Tensor  # (B, K, U) reasoning updates
     action: torch.Tensor  # (B, H, A) normalised action chunk
-    log_prob: torch.Tensor  # (B, K+1) log pi_phi(u_k | z_k) for k < K, then log pi_psi(executed chunk | z_K)
+    u_log_prob: torch.Tensor  # (B, K) log pi_phi(u_k | z_k)
+    action_log_prob: torch.Tensor  # (B, E) log pi_psi of each of the first E actions (0 for mean actions)
+    u_log_std: torch.Tensor  # (B, K, U) log sigma of pi_phi
     values: torch.Tensor  # (B, K+1) V(z_0) .. V(z_K)
     reasoning_entropy: torch.Tensor  # (B, K) H(pi_phi(. | z_k))
-    smoothness: torch.Tensor  # (B, K) ||z_{k+1} - z_k||^2
+    smoothness: torch.Tensor  # (B, K) ||z_{k+1} - z_k||^2 / Dz (mean over latent units, as in Stage 2)
     z_final: torch.Tensor  # (B, Dz) z_K (the next step's h_{t-1} when history has "latent")
 
+    def log_prob(self, n_exec: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, K+1): log pi_phi(u_k) for k < K, then log pi_psi of the actions the env executed
+        (the first n_exec (B,) of the chunk; all E when None): an episode that ends mid-chunk never
+        ran the rest, so its log-probability must not score them (issue 9)."""
+        steps = self.action_log_prob  # (B, E)
+        if n_exec is not None:
+            live = torch.arange(steps.shape[1], device=steps.device)[None] < n_exec.to(steps.device)[:, None]
+            steps = steps * live
+        return torch.cat([self.u_log_prob, steps.sum(1, keepdim=True)], 1)
 
-def executed_part(out: ActionOutput, n_exec: int) -> ActionOutput:
-    """The head's distribution over the first n_exec actions of the chunk: only those reach the env."""
-    return ActionOutput(mean=out.mean[:, :n_exec].float(),
-                        log_std=None if out.log_std is None else out.log_std.float(),
-                        logits=None if out.logits is None else out.logits[:, :n_exec].float())
+
+def action_step_log_probs(head, out: ActionOutput, action: torch.Tensor, n_exec: int) -> torch.Tensor:
+    """(B, n_exec) log pi_psi of each of the chunk's first n_exec actions (summed over action dims)."""
+    head._require_stochastic()
+    mean = out.mean[:, :n_exec].float()
+    a = action[:, :n_exec].float()
+    if head.kind == "bins":
+        n_bins = out.logits.shape[-1]
+        bins = ((a.clamp(-1, 1) + 1) / 2 * (n_bins - 1)).round().long()
+        logp = out.logits[:, :n_exec].float().log_softmax(-1).gather(-1, bins[..., None]).squeeze(-1)  # (B, E, A)
+        return logp.sum(-1)
+    log_std = out.log_std.float().expand_as(mean)
+    return gaussian_log_prob(a, mean, log_std)  # sums the last dim: (B, E)
 
 
 def unroll_decisions(model: AVAModel, ctx: ReasoningContext, n_steps: int, n_exec: int,
-                     u: torch.Tensor | None = None, action: torch.Tensor | None = None) -> Decisions:
-    """Sample a control step's decisions (u, action None) or re-evaluate stored ones under new weights."""
+                     u: torch.Tensor | None = None, action: torch.Tensor | None = None,
+                     action_mode: str = "sample") -> Decisions:
+    """Sample a control step's decisions (u, action None) or re-evaluate stored ones under new weights.
+
+    action_mode "mean" takes the head's mean chunk, the action evaluation executes: exploration
+    is then in u alone, and the action decision is deterministic (log-probability 0)."""
     z = model.init_latent(ctx)
     latents, steps = [z], []
     for k in range(n_steps):
@@ -60,36 +83,48 @@ def unroll_decisions(model: AVAModel, ctx: ReasoningContext, n_steps: int, n_exe
         latents.append(z)
     head = model.action_head
     out = model.act(z, ctx)
-    action = head.sample(out) if action is None else action
+    if action is None:
+        action = out.mean if action_mode == "mean" else head.sample(out)
     pooled = ctx.obs.pooled.detach()
     # The critic reads detached inputs: its loss trains the critic alone (lr_critic), never the
     # encoder or the latent path, which the policy optimiser owns (lr_policy).
     values = torch.stack([model.critic(zk.detach(), pooled) for zk in latents], 1)  # (B, K+1)
     # float32 under bf16 autocast: PPO's ratio exp(new - old) of log-probs summed over U or a chunk
     gauss = [(s.u.float(), s.u_mean.float(), s.u_log_std.float()) for s in steps]
-    log_prob = [gaussian_log_prob(*g) for g in gauss] + [head.log_prob(executed_part(out, n_exec),
-                                                                       action[:, :n_exec].float())]
+    if action_mode == "mean":
+        action_lp = torch.zeros(action.shape[0], n_exec, device=action.device)
+    else:
+        action_lp = action_step_log_probs(head, out, action, n_exec)
     return Decisions(u=torch.stack([s.u for s in steps], 1), action=action,
-                     log_prob=torch.stack(log_prob, 1),  # (B, K+1)
+                     u_log_prob=torch.stack([gaussian_log_prob(*g) for g in gauss], 1),  # (B, K)
+                     action_log_prob=action_lp,  # (B, E)
+                     u_log_std=torch.stack([g[2] for g in gauss], 1),  # (B, K, U)
                      values=values,
                      reasoning_entropy=torch.stack([gaussian_entropy(g[2]) for g in gauss], 1),  # (B, K)
-                     smoothness=torch.stack([s.dz.float().pow(2).sum(-1) for s in steps], 1),  # (B, K)
+                     smoothness=torch.stack([s.dz.float().pow(2).mean(-1) for s in steps], 1),  # (B, K)
                      z_final=z)
 
 
 def reasoning_rewards(dec: Decisions, cfg: PPOConfig) -> torch.Tensor:
-    """(B, K): -lambda1 * H(pi_phi) - lambda2 * ||dz||^2. The paper *penalises* the entropy of
-    pi_phi ("penalize excessive uncertainty in the reasoning update distribution", sec. RL-based
-    Latent Reasoning Denoising), the opposite sign of PPO's usual exploration bonus."""
+    """(B, K) rewards of the reasoning decisions.
+
+    reasoning_reward="paper": -lambda1 * H(pi_phi) - lambda2 * ||dz||^2 as the paper writes it (it
+    *penalises* the entropy of pi_phi, "penalize excessive uncertainty in the reasoning update
+    distribution"). A 64-d Gaussian narrower than sigma 0.242 has negative entropy, so that stream
+    is positive and a success, which ends the episode, ends it: the return-maximising policy
+    stops succeeding (issue 9, measured). "none" (default): zero; the two terms are loss terms.
+    """
+    if cfg.reasoning_reward == "none":
+        return torch.zeros_like(dec.reasoning_entropy, dtype=torch.float32)
     return -cfg.entropy_coef * dec.reasoning_entropy.float() - cfg.smoothness_coef * dec.smoothness.float()
 
 
 @torch.no_grad()
-def sample_step(policy: AVAPolicy, obs: dict, n_steps: int) -> Decisions:
+def sample_step(policy: AVAPolicy, obs: dict, n_steps: int, action_mode: str = "sample") -> Decisions:
     """Encode once (the model's context caches keys/values for all K iterations), then sample."""
     with policy._autocast():
         ctx = policy.encode(check_observation(obs, policy.config, batched=True), carried=False)
-        dec = unroll_decisions(policy.model, ctx, n_steps, policy.config.n_action_steps)
+        dec = unroll_decisions(policy.model, ctx, n_steps, policy.config.n_action_steps, action_mode=action_mode)
     return Decisions(**{f.name: getattr(dec, f.name).float() for f in dataclasses.fields(dec)})
 
 
@@ -110,7 +145,7 @@ class Rollout:
     tasks: list[str]  # (N,) instruction of each env (an env keeps its task)
     u: torch.Tensor  # (T, N, K, U)
     action: torch.Tensor  # (T, N, H, A)
-    log_prob: torch.Tensor  # (T, N, K+1)
+    log_prob: torch.Tensor  # (T, N, K+1), the action's over the actions executed
     values: torch.Tensor  # (T, N, K+1)
     rewards: torch.Tensor  # (T, N, K+1)
     dones: torch.Tensor  # (T, N) the episode ended while this step's chunk ran
@@ -130,8 +165,9 @@ class Rollout:
         def field(name: str) -> torch.Tensor:  # (T, N, ...)
             return torch.stack([getattr(d, name) for d in decisions])
 
+        log_prob = torch.stack([d.log_prob(n.to(dev)) for d, n in zip(decisions, n_exec)])  # (T, N, K+1)
         return cls(obs={k: torch.stack([o[k] for o in obs]) for k in obs[0] if k != "task"}, tasks=list(tasks),
-                   u=field("u"), action=field("action"), log_prob=field("log_prob"), values=field("values"),
+                   u=field("u"), action=field("action"), log_prob=log_prob, values=field("values"),
                    rewards=torch.stack(rewards), dones=torch.stack(dones).to(dev, torch.float32),
                    n_exec=torch.stack(n_exec).to(dev, torch.float32), last_value=last_value.to(dev),
                    reasoning_entropy=field("reasoning_entropy"))
@@ -140,19 +176,23 @@ class Rollout:
     def n_steps(self) -> int:
         return self.u.shape[0] * self.u.shape[1]
 
-    def advantages(self, gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    def advantages(self, gamma: float, lam: float, lam_within: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
         """GAE over each env's flattened sequence u_0..u_{K-1}, a_t, u_0, ..: (T, N, K+1) twice.
 
-        lambda applies per decision, inside a control step too. An episode cut by max_episode_steps
-        ends the bootstrap like a success does (as CleanRL does; the final frame is never encoded).
+        `lam` applies from one control step to the next and `lam_within` between the reasoning
+        iterations of one step (1: lambda per control step; lam everywhere compounded it to
+        0.95^7 per step, issue 9). An episode cut by max_episode_steps ends the sequence here; its
+        bootstrap value was added to the last task reward at collection (EnvRunner.collect).
         """
         T, N, D = self.rewards.shape
         discounts = torch.ones_like(self.rewards)
         discounts[..., -1] = gamma ** self.n_exec  # action decision -> the next step's first iteration
         dones = torch.zeros_like(self.rewards)
         dones[..., -1] = self.dones
+        lams = torch.full_like(self.rewards, lam_within)
+        lams[..., -1] = lam
         seq = lambda x: x.permute(0, 2, 1).reshape(T * D, N)  # noqa: E731  (T*(K+1), N) in decision order
-        adv, ret = gae(seq(self.rewards), seq(self.values), seq(dones), seq(discounts), lam, self.last_value)
+        adv, ret = gae(seq(self.rewards), seq(self.values), seq(dones), seq(discounts), seq(lams), self.last_value)
         back = lambda x: x.reshape(T, D, N).permute(0, 2, 1)  # noqa: E731
         return back(adv), back(ret)
 
@@ -163,6 +203,7 @@ class Rollout:
         obs = {k: flat(v) for k, v in self.obs.items()}
         obs["task"] = [self.tasks[i % N] for i in idx.tolist()]
         return {"obs": obs, "u": flat(self.u), "action": flat(self.action), "log_prob": flat(self.log_prob),
+                "n_exec": flat(self.n_exec),
                 "values": flat(self.values), "advantages": flat(advantages), "returns": flat(returns)}
 
 
@@ -225,7 +266,8 @@ class EnvRunner:
         return obs
 
     def execute(self, chunk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[dict]]:
-        """Run an (N, E, A) chunk; (task reward, ended, n_exec, finished episodes) per env."""
+        """Run an (N, E, A) chunk; (task reward, ended, n_exec, finished episodes) per env.
+        self.truncated says which ended by the step limit rather than by success."""
         reward, ended, n_exec = np.zeros(self.N, np.float32), np.zeros(self.N, bool), np.zeros(self.N, int)
         success = np.zeros(self.N, bool)
         for j in range(chunk.shape[1]):
@@ -238,6 +280,7 @@ class EnvRunner:
             ended |= np.asarray(info["episode_end"], bool)
         self.ep_return += reward
         self.ep_length += n_exec
+        self.truncated = ended & ~success
         finished = [{"return": float(self.ep_return[i]), "success": bool(success[i]), "length": int(self.ep_length[i])}
                     for i in np.flatnonzero(ended)]
         return reward, ended, n_exec, finished
@@ -259,9 +302,12 @@ class EnvRunner:
         obs, decisions, rewards, dones, n_execs, episodes = [], [], [], [], [], []
         for _ in range(cfg.rollout_steps):
             obs.append(self.policy_obs())
-            dec = sample_step(policy, obs[-1], cfg.reasoning_steps)
+            dec = sample_step(policy, obs[-1], cfg.reasoning_steps, cfg.rollout_actions)
             chunk = policy.normalizer.unaction(dec.action[:, :E]).cpu().numpy()  # (N, E, A) env units
             reward, ended, n_exec, finished = self.execute(chunk)
+            if cfg.bootstrap_truncated and self.truncated.any():  # a time limit is not a failure state:
+                value = state_value(policy, self.policy_obs()).cpu().numpy()  # V(last frame), SB3's fix
+                reward = reward + np.where(self.truncated, cfg.gamma ** n_exec * value, 0.0).astype(np.float32)
             self.next_history(chunk, dec.z_final, ended, n_exec)
             decisions.append(dec)
             rewards.append(torch.from_numpy(reward))
