@@ -9,7 +9,7 @@ STAMP   := $(VENV)/.installed
 export MUJOCO_GL ?= osmesa
 export GALLIUM_DRIVER ?= llvmpipe
 
-.PHONY: demo test test-slow sysdeps bench clean
+.PHONY: demo test test-slow sysdeps bench clean mt10 mt50
 
 # OSMesa for off-screen MuJoCo rendering without a GPU (CPU_NOTES: EGL fails here), ffmpeg for videos.
 sysdeps:
@@ -27,6 +27,15 @@ $(STAMP): pyproject.toml | sysdeps
 
 demo: $(STAMP)
 	$(BIN)/avavla demo
+
+# One command per suite: collect -> the four stages -> evaluate BC and the full policy (configs/<suite>.json).
+# Every step resumes, so rerunning after a kill continues. EVAL_EPISODES=20 is issue 8's protocol.
+EVAL_EPISODES ?= 20
+mt10 mt50: $(STAMP)
+	$(BIN)/avavla collect --config configs/$@.json --episodes-per-task 50
+	$(BIN)/avavla train --stage all --config configs/$@.json --resume
+	$(BIN)/avavla eval --policy runs/$@/bc/policy --suite $@ --episodes-per-task $(EVAL_EPISODES) --fixed-depth 6 --out runs/$@/eval_bc
+	$(BIN)/avavla eval --policy runs/$@/calibrate/policy --suite $@ --episodes-per-task $(EVAL_EPISODES) --out runs/$@/eval_full
 
 test: $(STAMP)
 	$(BIN)/pytest -q

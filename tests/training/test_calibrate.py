@@ -219,3 +219,18 @@ def test_risk_rows_keep_frames_a_stride_apart():
     trace = DepthTrace(*(torch.zeros(7, 1) for _ in range(6)), frames)
     assert risk_rows(trace, 8).tolist() == [0, 3, 4, 6]
     assert risk_rows(trace, 1).tolist() == list(range(7))
+
+
+def test_agreement_rule_exits_where_successive_depths_agree():
+    from avavla.training.calibrate import DepthTrace, agreement_depths
+
+    # 3 samples, K = 4; executed part = the first action. Per-depth action values:
+    values = torch.tensor([[0.0, 1.0, 1.01, 1.02],   # depth 3 agrees with depth 2 -> exit at 3
+                           [0.0, 0.0, 5.0, 9.0],    # depth 2 agrees with 1 -> exit at 2
+                           [0.0, 1.0, 2.0, 3.0]])   # never agrees -> K
+    actions = values[:, :, None, None].expand(3, 4, 2, 1).clone()
+    actions[:, :, 1] += torch.randn(3, 4, 1) * 10  # the unexecuted action does not count
+    trace = DepthTrace(torch.zeros(3, 4, 2), actions, torch.zeros(3, 2, 1), torch.zeros(3, 2, dtype=torch.bool),
+                       torch.zeros(3, 4), torch.ones(3, 4, dtype=torch.bool), torch.arange(3))
+    assert agreement_depths(trace, 0.05, 1, 1).tolist() == [3, 2, 4]
+    assert agreement_depths(trace, 0.05, 3, 1).tolist() == [3, 4, 4]  # min_steps 3: depth 2 may not exit

@@ -58,6 +58,20 @@ def test_warmup_trains_only_the_latent_path(dataset, tmp_path):
     after = AVAPolicy.from_pretrained(tmp_path / "run" / "warmup" / "policy").state_dict()
     changed = {k.split(".")[1] for k in before if not torch.equal(before[k], after[k])}
     assert changed == {"init", "reasoning_policy", "transition"}
+    last = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()][-1]
+    assert last["stage"] == "warmup"  # the held-out check of Stage 2 against the BC policy it starts from
+    assert last["val/relative_change"] == pytest.approx(
+        last["val/final_depth_loss"] / last["val/before_final_depth_loss"] - 1.0)
+
+
+def test_warmup_check_warns_when_bc_is_undone():
+    from avavla.training.supervised import warmup_check
+
+    key = "val/final_depth_loss"
+    assert warmup_check({key: 0.04}, {key: 0.041})["val/relative_change"] == pytest.approx(0.025)
+    with pytest.warns(UserWarning, match="raised the held-out action error by 54%"):
+        warmup_check({key: 0.041}, {key: 0.063})
+    assert warmup_check({}, {key: 0.1}) == {}
 
 
 def test_existing_run_needs_resume(dataset, tmp_path):
@@ -149,3 +163,17 @@ def test_kill_between_the_two_renames_is_recovered(tmp_path):
     assert recover_interrupted_swap(tmp_path / "bc")
     assert (tmp_path / "bc" / "trainer_state.json").exists() and not old.exists()
     assert not recover_interrupted_swap(tmp_path / "bc")
+
+
+@pytest.mark.parametrize("suite", ["mt10", "mt50"])
+def test_recipe_files_load_on_top_of_their_preset(suite):
+    from pathlib import Path
+
+    from avavla.data.collect import parse_args
+
+    path = Path(__file__).parents[2] / "configs" / f"{suite}.json"
+    cfg = TrainConfig.load(path)
+    assert cfg.suite == suite and cfg.preset == "small" and cfg.data.root == f"data/{suite}"
+    assert cfg.ppo.bc_coef == TrainConfig.preset_config("small").ppo.bc_coef  # unnamed fields: the preset's
+    collect = parse_args(["--config", str(path)])  # `avavla collect --config` records what the model reads
+    assert collect.cameras == cfg.model.cameras and collect.out == cfg.data.root and collect.suite == suite

@@ -248,21 +248,35 @@ def _print_summary(out: Path, n_episodes: int, report: dict) -> None:
 def parse_args(argv: list[str]) -> CollectConfig:
     defaults = CollectConfig.__dataclass_fields__
     p = argparse.ArgumentParser(prog="avavla collect", description=__doc__.split("\n\n")[0])
-    p.add_argument("--suite", default=defaults["suite"].default, help="suite, group, task or comma list")
+    p.add_argument("--config", help="a training config (configs/mt10.json): its suite, data.root, cameras and "
+                                    "image size are the defaults of --suite, --out, --cameras, --image-size")
+    p.add_argument("--suite", help=f"suite, group, task or comma list (default {defaults['suite'].default})")
     p.add_argument("--episodes-per-task", type=int, default=defaults["episodes_per_task"].default)
-    p.add_argument("--out", required=True, help="dataset folder to create")
+    p.add_argument("--out", help="dataset folder to create (required without --config)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (0 = in-process)")
-    p.add_argument("--image-size", type=int, default=defaults["image_size"].default)
-    p.add_argument("--cameras", default="corner2", help="comma-separated camera names")
+    p.add_argument("--image-size", type=int, help=f"default {defaults['image_size'].default}")
+    p.add_argument("--cameras", help="comma-separated camera names (default corner2)")
     p.add_argument("--seed", type=int, default=defaults["seed"].default)
     p.add_argument("--max-attempts", type=int, default=defaults["max_attempts"].default)
     p.add_argument("--max-steps", type=int, default=defaults["max_steps"].default)
     p.add_argument("--overwrite", action="store_true", help="replace a complete dataset at --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
-    return CollectConfig(suite=a.suite, episodes_per_task=a.episodes_per_task, out=a.out, workers=a.workers,
-                         image_size=a.image_size, cameras=tuple(c for c in a.cameras.split(",") if c), seed=a.seed,
-                         max_attempts=a.max_attempts, max_steps=a.max_steps, overwrite=a.overwrite,
+    base = {"suite": defaults["suite"].default, "out": None, "cameras": "corner2",
+            "image_size": defaults["image_size"].default}
+    if a.config:
+        from avavla.training.config import TrainConfig
+
+        train = TrainConfig.load(a.config)
+        base = {"suite": train.suite, "out": train.data.root, "cameras": ",".join(train.model.cameras),
+                "image_size": train.model.image_size}
+    given = {k: getattr(a, k) for k in base if getattr(a, k) is not None}
+    v = base | given
+    if v["out"] is None:
+        p.error("--out is required (or --config, whose data.root it takes)")
+    return CollectConfig(suite=v["suite"], episodes_per_task=a.episodes_per_task, out=v["out"], workers=a.workers,
+                         image_size=v["image_size"], cameras=tuple(c for c in v["cameras"].split(",") if c),
+                         seed=a.seed, max_attempts=a.max_attempts, max_steps=a.max_steps, overwrite=a.overwrite,
                          progress=not a.no_progress)
 
 

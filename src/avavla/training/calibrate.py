@@ -268,6 +268,48 @@ def sweep(trace: DepthTrace, scores: torch.Tensor, taus: Iterable[float], min_st
     return rows, errors
 
 
+def agreement_depths(trace: DepthTrace, eta: float, min_steps: int, n_exec: int) -> torch.Tensor:
+    """(N,) exit depths of DeeR-VLA's rule (Yue et al., 2024): stop after the first iteration k >= min_steps
+    whose executed actions moved by at most eta (inf-norm) from iteration k-1's; else at K."""
+    N, K = trace.actions.shape[:2]
+    moved = executed_deviation(trace.actions[:, 1:], trace.actions[:, :-1], n_exec)  # (N, K-1): depth 2..K
+    depth = torch.full((N,), K, dtype=torch.long, device=moved.device)
+    done = torch.zeros(N, dtype=torch.bool, device=moved.device)
+    for k in range(max(min_steps, 2), K):  # depth k agrees with depth k - 1
+        now = (moved[:, k - 2] <= eta) & ~done
+        depth[now], done = k, done | now
+    return depth
+
+
+def agreement_sweep(trace: DepthTrace, etas: Iterable[float], min_steps: int, epsilon: float, n_exec: int,
+                    stride: int) -> tuple[list[dict], dict[float, np.ndarray]]:
+    """The sweep of `sweep` for the agreement rule, threshold eta instead of tau (compared in calibration.json)."""
+    rows, errors, error = [], {}, trace.error
+    tested = risk_rows(trace, stride)
+    for eta in etas:
+        depth = agreement_depths(trace, eta, min_steps, n_exec)
+        exceeded = deviation(trace, depth, n_exec) > epsilon
+        errors[float(eta)] = exceeded[tested].cpu().numpy()
+        rows.append({"eta": float(eta), "mean_steps": depth.float().mean().item(),
+                     "action_error": error[torch.arange(len(depth)), depth - 1].mean().item(),
+                     "risk": exceeded.float().mean().item()})
+    return rows, errors
+
+
+def compare_agreement(val: DepthTrace, cfg: CalibrateConfig, min_steps: int, n_exec: int) -> dict:
+    """DeeR-VLA's exit rule on the same held-out traces and risk test as the gate: its sweep and the
+    loosest eta LTT certifies (tested from the strictest eta up, as taus are from the highest down)."""
+    etas = [cfg.risk_epsilon * f for f in (0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0, 1.5, 2.0)]
+    rows, errors = agreement_sweep(val, etas, min_steps, cfg.risk_epsilon, n_exec, cfg.risk_stride)
+    # select_tau tests from the largest key down; a small eta is the conservative end, so key by -eta
+    chosen, table = select_tau([-e for e in errors], {-e: v for e, v in errors.items()}, cfg.risk_delta,
+                               cfg.risk_confidence)
+    eta = None if chosen is None else -chosen
+    row = next((r for r in rows if eta is not None and abs(r["eta"] - eta) < 1e-12), None)
+    return {"sweep": rows, "eta": eta, "mean_steps": None if row is None else row["mean_steps"],
+            "ltt": [{"eta": -r["tau"], **{k: v for k, v in r.items() if k != "tau"}} for r in table]}
+
+
 # ---------------------------------------------------------------------------- the stage
 def choose_tau(errors: dict[float, np.ndarray], cfg: CalibrateConfig) -> dict:
     """The LTT choice with its bound; NEVER_EXIT_TAU when no tau is certified (always full depth)."""
@@ -303,12 +345,13 @@ def calibrate(policy: AVAPolicy, cfg: CalibrateConfig, train_batches: Iterable[d
                          cfg.risk_epsilon, policy.config.n_action_steps, cfg.risk_stride)
     choice = choose_tau(errors, cfg)
     apply_tau(policy, choice["tau"])
+    agreement = compare_agreement(val, cfg, policy.min_steps, policy.config.n_action_steps)
     return {"tau": choice["tau"], "tau_source": choice["source"], "quality": cfg.quality,
             "positive_rate": {"train": train.labels.float().mean().item(), "val": val.labels.float().mean().item()},
             "gate": gate_logs, "n_train": len(train.z), "n_val": len(val.z), "label_rule": cfg.label_rule,
             "n_risk_samples": len(risk_rows(val, cfg.risk_stride)), "risk_stride": cfg.risk_stride,
             "full_depth": {"mean_steps": float(policy.max_steps), "action_error": val.error[:, -1].mean().item()},
-            "sweep": rows, "ltt": choice["ltt"], "bound": choice["bound"]}
+            "sweep": rows, "ltt": choice["ltt"], "bound": choice["bound"], "agreement_rule": agreement}
 
 
 def run_calibrate(policy: AVAPolicy, cfg: CalibrateConfig, run: StageRun, train_batches: Iterable[dict],

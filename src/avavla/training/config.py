@@ -159,7 +159,11 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainConfig:
-        cfg = cls()
+        """A full config (train_config.json) or a partial one: fields it names replace those of its
+        "preset" (default "small"), so a recipe file lists only what differs (configs/mt10.json)."""
+        if not isinstance(data, dict):
+            raise ValueError(f"a training config must be a JSON object; got {type(data).__name__}")
+        cfg = cls.preset_config(data.get("preset", "small"))
         return cfg.override({k: v for k, v in _flatten(data).items()})
 
     def save(self, path: str | Path) -> None:

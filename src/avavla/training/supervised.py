@@ -9,6 +9,7 @@ action loss plus lambda2 * ||z_{k+1} - z_k||^2 (lambda1 = 0), with sampled u.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterator
 
 import torch
@@ -95,6 +96,7 @@ def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, trai
     params = [p for p in params if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = cosine_schedule(optimizer, cfg)
+    before = validation_loss(policy, val_ds, cfg) if run.stage == "warmup" and start_is_fresh(run) else {}
     model = run.wrap(policy.train())  # DDP broadcasts rank 0's weights: the EMA starts from those
     ema = EMA(params, cfg.ema_decay)
     objects = {"optimizer": optimizer, "scheduler": scheduler, "ema": ema}
@@ -121,6 +123,7 @@ def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, trai
         logs.update({f"raw_{k}": v for k, v in validation_loss(policy, val_ds, cfg).items()})
         ema.copy_to_params()
     logs.update(validation_loss(policy, val_ds, cfg))
+    logs.update(warmup_check(before, logs))
     if logs:
         run.log(cfg.steps, logs)
     for p in policy.parameters():
@@ -128,6 +131,27 @@ def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, trai
     frozen_pretrained(policy)
     run.save(policy, cfg.steps, done=True, objects=objects, metrics=logs)
     return logs
+
+
+def start_is_fresh(run: StageRun) -> bool:
+    status = run.status()
+    return not status or status["done"]
+
+
+WARMUP_TOLERANCE = 0.10  # held-out action error may rise this much (relative) in Stage 2
+
+
+def warmup_check(before: dict, after: dict) -> dict:
+    """Stage 2 must not undo BC (issue 9: it raised held-out action error by 53%): log the held-out
+    error before and after, and warn when it rose by more than WARMUP_TOLERANCE."""
+    key = "val/final_depth_loss"
+    if key not in before or key not in after:
+        return {}
+    rise = after[key] / max(before[key], 1e-12) - 1.0
+    if rise > WARMUP_TOLERANCE:
+        warnings.warn(f"latent warmup raised the held-out action error by {100 * rise:.0f}% "
+                      f"({before[key]:.4f} -> {after[key]:.4f}); lower warmup.smoothness or warmup.lr", stacklevel=2)
+    return {"val/before_final_depth_loss": before[key], "val/relative_change": rise}
 
 
 class EMA:
