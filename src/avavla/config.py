@@ -16,6 +16,7 @@ from avavla.utils.names import lookup
 
 ACTION_HEADS = ("l1", "gaussian", "bins")
 VISION_POS = ("none", "learned")
+EXIT_RULES = ("gate", "agreement")
 READOUTS = ("mean", "flatten")
 HISTORY_PARTS = ("action", "latent")
 # names of avavla.model.backbones' registries, checked here so a bad config fails before any build
@@ -66,6 +67,8 @@ class AVAConfig:
     gate_hidden: int = 128  # exit gate MLP width
     tau: float = 0.55  # exit threshold: stop when g_omega(z) > tau (paper sec. 3.5)
     min_steps: int = 1  # reasoning iterations always run before the gate may exit
+    exit_rule: str = "gate"  # "gate": g_omega(z) > tau; "agreement": DeeR-VLA's successive-action agreement
+    agreement_eta: float = 0.05  # "agreement": exit when executed actions moved <= this (normalised units)
     max_steps: int = 6  # K_max: iterations when the gate never fires
     train_steps: int = 6  # iterations unrolled in BC / warmup (= max_steps: every exit depth is trained)
     deep_supervision: bool = True  # action loss at every iteration, so any exit depth acts well
@@ -111,6 +114,8 @@ class AVAConfig:
                 lookup("history part", part, dict.fromkeys(HISTORY_PARTS))
         if self.temporal_ensemble < 0:
             raise ValueError(f"temporal_ensemble={self.temporal_ensemble} must be >= 0 (0 turns it off)")
+        if self.exit_rule not in EXIT_RULES:
+            lookup("exit_rule", self.exit_rule, dict.fromkeys(EXIT_RULES))
         if self.vision_pos not in VISION_POS:
             lookup("vision_pos", self.vision_pos, dict.fromkeys(VISION_POS))
         if self.readout not in READOUTS:

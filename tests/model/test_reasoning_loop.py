@@ -104,3 +104,34 @@ def test_scheduled_exit_beyond_max_steps_still_stops_at_max(policy, obs):
 def test_exit_at_of_the_wrong_length_is_refused(policy, obs):
     with pytest.raises(ValueError, match="exit_at has 2 entries; expected one exit depth per sample"):
         run(policy, obs, exit_at=torch.tensor([1, 2]))
+
+
+def test_agreement_exit_rule_stops_where_successive_actions_agree():
+    """DeeR-VLA's rule through policy.reason: each sample's depth is the first k >= 2 whose executed
+    actions lie within eta of depth k-1's, checked against decoding every depth by hand."""
+    import torch
+
+    from avavla.config import AVAConfig
+    from avavla.policy import AVAPolicy
+    from avavla.policy.inputs import check_observation
+    from avavla.utils.fake import fake_obs
+
+    torch.manual_seed(0)
+    for eta in (1e-4, 0.02, 10.0):
+        policy = AVAPolicy(AVAConfig.preset("tiny", exit_rule="agreement", agreement_eta=eta)).eval()
+        obs = check_observation(fake_obs(policy.config, 6), policy.config)
+        ctx, result, _ = policy.reason(obs)
+        with torch.no_grad():
+            c = policy.encode(obs, carried=False)
+            _, steps = policy.model.unroll(c, policy.max_steps, "mean")
+            acts = [policy.model.act(s.z, c).mean[:, : policy.config.n_action_steps] for s in steps]
+        expected = []
+        for i in range(6):
+            depth = policy.max_steps
+            for k in range(1, policy.max_steps):
+                if (acts[k][i] - acts[k - 1][i]).abs().max() <= eta:
+                    depth = k + 1
+                    break
+            expected.append(depth)
+        assert result.steps.tolist() == expected
+    assert expected == [2] * 6  # eta 10: the first comparison agrees

@@ -19,7 +19,9 @@ from avavla.model.action_head import ActionHead, ActionOutput
 from avavla.model.attention import KV
 from avavla.model.critic import Critic
 from avavla.model.encoder import EncodedObs, MultimodalEncoder
-from avavla.model.early_exit import ExitRecord, ModuleIteration, OnExit, ReasoningResult, run_dynamic, run_synchronous
+from avavla.model.early_exit import (
+    AgreementIteration, ExitRecord, ModuleIteration, OnExit, ReasoningResult, run_dynamic, run_synchronous,
+)
 from avavla.model.exit_gate import ExitGate
 from avavla.model.fused import FusedReasoner
 from avavla.model.reasoning_policy import ReasoningPolicy, gaussian_entropy, gaussian_log_prob
@@ -162,6 +164,8 @@ class AVAModel(nn.Module):
         slowest sample exits; each sample keeps the latent it exited with), the baseline of the
         paper's "Inference Optimization". exit_at (B,) forces each sample's exit depth while the gate
         is still evaluated, so benchmarks can fix an exit distribution on an untrained model.
+        With cfg.exit_rule="agreement" the gate is replaced by DeeR-VLA's rule (successive depths'
+        executed actions within cfg.agreement_eta), run synchronously; tau is then unused.
         on_exit(rows, z, actions, steps): with dynamic=True the samples that exit are decoded at once and
         reported while the rest keep reasoning (the paper's "immediately proceed to action
         generation"; a server can answer them early); synchronous mode decodes and reports the
@@ -176,6 +180,8 @@ class AVAModel(nn.Module):
         if not 1 <= min_steps <= max_steps:
             raise ValueError(f"need 1 <= min_steps <= max_steps, got min_steps={min_steps}, max_steps={max_steps}")
         it = self._iteration()
+        if self.cfg.exit_rule == "agreement":  # scores are 0/1 agreement flags; rows must not reorder
+            it, dynamic, tau = AgreementIteration(it, self.cfg.agreement_eta, self.cfg.n_action_steps), False, 0.5
         c = it.context(ctx, donate=donate and dynamic)
         ctx.donated = donate and dynamic and ctx.kv is not None and it is self._fused
         z = it.init_latent(ctx)

@@ -183,3 +183,43 @@ class ModuleIteration:
 
     def restore(self, ctx) -> None:
         pass  # selections copy; the caller's context is never changed
+
+
+class AgreementIteration:
+    """DeeR-VLA's exit rule (Yue et al., 2024) in place of the gate g_omega: after iteration k a
+    sample scores 1 when the first n_exec actions decoded from z_k lie within eta (inf-norm) of
+    those decoded from z_(k-1), else 0 (exit when score > tau, tau in [0, 1)). Each iteration
+    pays an action-head pass. Used with the synchronous loop, whose rows never reorder, so the
+    previous actions stay aligned with their samples."""
+
+    def __init__(self, it, eta: float, n_exec: int):
+        self.it, self.eta, self.n_exec = it, eta, n_exec
+        self.c, self.prev = None, None
+
+    def context(self, ctx, donate: bool = False):
+        self.c, self.prev = self.it.context(ctx, donate), None
+        return self.c
+
+    def init_latent(self, ctx) -> torch.Tensor:
+        return self.it.init_latent(ctx)
+
+    def pre(self, z: torch.Tensor):
+        return self.it.pre(z)
+
+    def step(self, z: torch.Tensor, pre, c):
+        return self.it.step(z, pre, c)
+
+    def gate(self, z: torch.Tensor, pre) -> torch.Tensor:
+        a = self.it.act(z, self.c)[:, : self.n_exec]  # (B, n_exec, A)
+        if self.prev is None:
+            score = torch.zeros(z.shape[0], device=z.device)
+        else:
+            score = ((a - self.prev).abs().flatten(1).amax(-1) <= self.eta).float()
+        self.prev = a
+        return score
+
+    def act(self, z: torch.Tensor, c) -> torch.Tensor:
+        return self.it.act(z, c)
+
+    def restore(self, c) -> None:
+        self.it.restore(c)
