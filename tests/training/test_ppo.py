@@ -241,3 +241,44 @@ def test_run_ppo_on_reach_logs_checkpoints_and_resumes(tmp_path, monkeypatch):
     for k, v in resumed.model.exit_gate.state_dict().items():
         torch.testing.assert_close(v, gate[k])  # Stage 4 calibrates g_omega; PPO leaves it alone
     assert all(p.requires_grad for p in resumed.model.exit_gate.parameters())
+
+
+def test_rloo_advantages_and_uninformative_groups():
+    from avavla.training.ppo_rollout import rloo_advantages
+
+    adv, informative = rloo_advantages([1, 0, 0, 1, 1, 1, 1, 1], 4)
+    # group 1: R = (1, 0, 0, 1): R_i - mean of the other three
+    assert adv[:4].tolist() == pytest.approx([1 - 1 / 3, -2 / 3, -2 / 3, 1 - 1 / 3])
+    assert informative.tolist() == [True] * 4 + [False] * 4  # all succeeded: dropped
+    assert adv[4:].tolist() == [0.0] * 4
+
+
+@pytest.mark.sim
+def test_grouped_rollouts_share_a_seed_and_train_on_informative_episodes(tmp_path):
+    from avavla.training.ppo_rollout import EnvRunner
+
+    train = TrainConfig.preset_config("tiny")
+    cfg = dataclasses.replace(train.ppo, advantage="grouped", group_size=2, n_envs=4, max_episode_steps=12)
+    policy = AVAPolicy(train.model)
+    runner = EnvRunner(policy, ["reach-v3", "push-v3"], cfg, seed=0, async_=False)
+    try:
+        assert runner.tasks[0] == runner.tasks[1] != runner.tasks[2] == runner.tasks[3]
+        seeds = runner._group_seeds()
+        assert seeds[0] == seeds[1] != seeds[2] == seeds[3]
+        rollout, episodes, env_steps = runner.collect_groups(policy.eval())
+    finally:
+        runner.close()
+    assert len(episodes) == 4 and env_steps == sum(e["length"] for e in episodes)
+    assert rollout.valid.shape == rollout.dones.shape and rollout.dones.sum() == 4  # each episode ends once
+    adv, ret = rollout.advantages(cfg.gamma, cfg.gae_lambda)
+    assert torch.equal(adv[..., 0], rollout.fixed_advantages)
+    loss_fn, (optimizers, params) = PPOLoss(policy, cfg), make_optimizers(policy, cfg)
+    metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg)
+    assert metrics["charts/trained_steps_fraction"] == pytest.approx(float(rollout.valid.mean()))
+    # an untrained policy fails every episode: nothing informative, nothing trained; with signal it trains
+    rollout.valid = torch.ones_like(rollout.valid)
+    rollout.fixed_advantages = torch.randn_like(rollout.fixed_advantages)
+    before = policy.model.reasoning_policy.mean.weight.detach().clone()
+    metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg)
+    assert metrics["charts/trained_steps_fraction"] == 1.0 and "losses/approx_kl" in metrics
+    assert not torch.equal(before, policy.model.reasoning_policy.mean.weight)

@@ -83,6 +83,12 @@ class PPOConfig:
     grad_clip: float = 1.0
     value_coef: float = 0.5
     critic_warmup_iterations: int = 2  # first iterations update the critic only (it starts fresh)
+    # "gae": the critic's GAE over rollout_steps control steps; "grouped": critic-free RLOO over
+    # groups of group_size whole episodes from one task and seed (RIPT-VLA, SimpleVLA-RL): each
+    # episode's decisions get its return minus the mean of the others'; groups that all succeed or
+    # all fail carry no signal and are dropped
+    advantage: str = "gae"
+    group_size: int = 4
     lambda_within_step: float = 1.0  # GAE lambda between reasoning iterations of one control step
     bootstrap_truncated: bool = True  # an episode cut by max_episode_steps bootstraps from V(last frame)
     shaped_reward: bool = False  # add the simulator's shaped reward (scaled) to the success reward
@@ -95,7 +101,11 @@ class PPOConfig:
     torch_threads: int = 1  # CPU intra-op threads during Stage 3 (0: torch's default); see ppo.run_ppo
 
     def __post_init__(self):
-        for name, options in (("reasoning_reward", ("none", "paper")), ("rollout_actions", ("mean", "sample"))):
+        if self.advantage == "grouped" and (self.group_size < 2 or self.n_envs % self.group_size):
+            raise ValueError(f"advantage='grouped' needs group_size >= 2 dividing n_envs; got group_size="
+                             f"{self.group_size}, n_envs={self.n_envs}")
+        for name, options in (("reasoning_reward", ("none", "paper")), ("rollout_actions", ("mean", "sample")),
+                              ("advantage", ("gae", "grouped"))):
             if getattr(self, name) not in options:
                 lookup(f"ppo.{name}", getattr(self, name), dict.fromkeys(options))
 

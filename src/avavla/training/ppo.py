@@ -113,7 +113,8 @@ def ppo_update(loss_fn: nn.Module, optimizers: dict, params: dict, rollout: Roll
     stats = defaultdict(list)
     stepping = {k: v for k, v in optimizers.items() if not critic_only or k == "critic_optimizer"}
     for _ in range(cfg.epochs):
-        for idx in torch.randperm(rollout.n_steps).split(cfg.minibatch_size):
+        usable = rollout.usable_steps()
+        for idx in usable[torch.randperm(len(usable))].split(cfg.minibatch_size) if len(usable) else ():
             terms, mb_stats = loss_fn(rollout.minibatch(idx, advantages, returns),
                                       next(demos) if demos is not None and not critic_only else None, critic_only)
             sum(terms.values()).backward()
@@ -123,6 +124,7 @@ def ppo_update(loss_fn: nn.Module, optimizers: dict, params: dict, rollout: Roll
                 stats[k].append(float(v))
     out = {f"losses/{k}": float(np.mean(v)) for k, v in stats.items()}
     out["losses/explained_variance"] = explained_variance(rollout.values, returns)
+    out["charts/trained_steps_fraction"] = len(rollout.usable_steps()) / rollout.n_steps
     return out
 
 
@@ -143,7 +145,7 @@ def train_iteration(policy: AVAPolicy, loss_fn: nn.Module, optimizers: dict, par
     """One rollout (eval mode, no grad) and one update (train mode): (metrics, env steps on this rank)."""
     t0 = time.perf_counter()
     policy.eval()
-    rollout, episodes, env_steps = envs.collect(policy)
+    rollout, episodes, env_steps = envs.collect_groups(policy) if cfg.advantage == "grouped" else envs.collect(policy)
     t1 = time.perf_counter()
     policy.train()
     metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg, demos, critic_only)
@@ -217,7 +219,7 @@ def run_ppo(policy: AVAPolicy, cfg: PPOConfig, run: StageRun, tasks: list[str], 
             with run.progress(cfg.iterations, initial=start) as bar:
                 for it in range(start, cfg.iterations):
                     metrics, steps = train_iteration(policy, loss_fn, optimizers, params, envs, cfg, bc,
-                                                     run.dist.world_size, critic_only=it < cfg.critic_warmup_iterations)
+                                                     run.dist.world_size, critic_only=cfg.advantage == "gae" and it < cfg.critic_warmup_iterations)
                     env_steps += steps * run.dist.world_size
                     metrics["charts/env_steps"] = env_steps
                     step = it + 1

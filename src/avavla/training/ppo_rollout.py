@@ -152,6 +152,8 @@ class Rollout:
     n_exec: torch.Tensor  # (T, N) env steps the chunk executed
     last_value: torch.Tensor  # (N,) V(z_0) after the last step
     reasoning_entropy: torch.Tensor  # (T, N, K)
+    valid: torch.Tensor | None = None  # (T, N) steps the update uses (grouped: live, informative episodes)
+    fixed_advantages: torch.Tensor | None = None  # (T, N) grouped mode: one advantage per episode
 
     @classmethod
     def stack(cls, obs: list[dict], decisions: list[Decisions], task_rewards: list[torch.Tensor],
@@ -176,6 +178,12 @@ class Rollout:
     def n_steps(self) -> int:
         return self.u.shape[0] * self.u.shape[1]
 
+    def usable_steps(self) -> torch.Tensor:
+        """Flat indices (over T * N) of the control steps the update trains on."""
+        if self.valid is None:
+            return torch.arange(self.n_steps)
+        return torch.nonzero(self.valid.flatten().cpu() > 0).flatten()
+
     def advantages(self, gamma: float, lam: float, lam_within: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
         """GAE over each env's flattened sequence u_0..u_{K-1}, a_t, u_0, ..: (T, N, K+1) twice.
 
@@ -185,6 +193,9 @@ class Rollout:
         bootstrap value was added to the last task reward at collection (EnvRunner.collect).
         """
         T, N, D = self.rewards.shape
+        if self.fixed_advantages is not None:  # critic-free: every decision of an episode shares its advantage
+            adv = self.fixed_advantages[..., None].expand(T, N, D).to(self.values)
+            return adv, self.values  # value targets = the rollout's own values: the critic is not trained
         discounts = torch.ones_like(self.rewards)
         discounts[..., -1] = gamma ** self.n_exec  # action decision -> the next step's first iteration
         dones = torch.zeros_like(self.rewards)
@@ -214,13 +225,25 @@ def task_reward(env_reward: np.ndarray, success: np.ndarray, cfg: PPOConfig) -> 
     return r + cfg.shaped_scale * env_reward.astype(np.float32) if cfg.shaped_reward else r
 
 
-def env_configs(policy: AVAPolicy, tasks: list[str], n_envs: int, rank: int, max_steps: int) -> list:
-    """Tasks round-robin over every env of every rank (rank r holds envs r*n .. r*n + n - 1)."""
+def env_configs(policy: AVAPolicy, tasks: list[str], n_envs: int, rank: int, max_steps: int,
+                group_size: int = 1) -> list:
+    """Tasks round-robin over every env (group of group_size envs) of every rank (rank r holds envs
+    r*n .. r*n + n - 1)."""
     from avavla.envs import EnvConfig
 
-    c = policy.config
-    return [EnvConfig(task=tasks[(rank * n_envs + i) % len(tasks)], image_size=c.image_size, cameras=c.cameras,
-                      max_steps=max_steps) for i in range(n_envs)]
+    c, groups = policy.config, n_envs // group_size
+    return [EnvConfig(task=tasks[(rank * groups + i // group_size) % len(tasks)], image_size=c.image_size,
+                      cameras=c.cameras, max_steps=max_steps) for i in range(n_envs)]
+
+
+def rloo_advantages(returns: np.ndarray, group_size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) episode returns in consecutive groups -> (advantage, informative) per episode:
+    R_i minus the mean of the other episodes of its group (RLOO, Kool et al. 2019); a group whose
+    returns are all equal is not informative (its advantages are 0 and it is dropped)."""
+    r = np.asarray(returns, np.float64).reshape(-1, group_size)  # (groups, G)
+    others = (r.sum(1, keepdims=True) - r) / (group_size - 1)
+    informative = np.repeat(np.ptp(r, axis=1) > 0, group_size)
+    return (r - others).reshape(-1), informative
 
 
 class EnvRunner:
@@ -238,7 +261,8 @@ class EnvRunner:
         from avavla.evaluation.evaluate import make_eval_env
 
         self.cfg, self.seed, self.rank, self.world, self.count = cfg, seed, rank, world_size, first_episode
-        cfgs = env_configs(policy, tasks, cfg.n_envs, rank, cfg.max_episode_steps)
+        self.G = cfg.group_size if cfg.advantage == "grouped" else 1
+        cfgs = env_configs(policy, tasks, cfg.n_envs, rank, cfg.max_episode_steps, self.G)
         self.venv = make_vector_env(cfgs, async_=async_, autoreset_mode=gym.vector.AutoresetMode.DISABLED,
                                     env_fn=make_eval_env)
         self.N, self.pcfg = cfg.n_envs, policy.config
@@ -253,6 +277,10 @@ class EnvRunner:
         seeds = [(self.seed + self.rank + self.world * (self.count + i)) % EVAL_SEED_OFFSET for i in range(n)]
         self.count += n
         return seeds
+
+    def _group_seeds(self) -> list[int]:
+        """One fresh seed per group, repeated for its G envs: the episodes of a group start alike."""
+        return [s for s in self._seeds(self.N // self.G) for _ in range(self.G)]
 
     def policy_obs(self) -> dict:
         """The current observation in the policy's input format (batched over envs, CPU tensors)."""
@@ -316,6 +344,37 @@ class EnvRunner:
             episodes += finished
         last_value = state_value(policy, self.policy_obs())
         rollout = Rollout.stack(obs, decisions, rewards, dones, n_execs, self.tasks, last_value, cfg)
+        return rollout, episodes, int(sum(int(n.sum()) for n in n_execs))
+
+    def collect_groups(self, policy: AVAPolicy) -> tuple[Rollout, list[dict], int]:
+        """Grouped mode: every env runs one whole episode from its group's seed; RLOO advantages."""
+        cfg, E = self.cfg, self.pcfg.n_action_steps
+        self.obs, _ = self.venv.reset(seed=self._group_seeds())
+        self.prev_action.zero_(), self.prev_latent.zero_()
+        self.ep_return[:], self.ep_length[:] = 0.0, 0
+        obs, decisions, rewards, dones, n_execs, alive, episodes = [], [], [], [], [], [], []
+        live = np.ones(self.N, bool)
+        for _ in range(-(-cfg.max_episode_steps // E)):
+            obs.append(self.policy_obs())
+            dec = sample_step(policy, obs[-1], cfg.reasoning_steps, cfg.rollout_actions)
+            chunk = policy.normalizer.unaction(dec.action[:, :E]).cpu().numpy()  # (N, E, A)
+            reward, ended, n_exec, finished = self.execute(chunk)
+            alive.append(torch.from_numpy(live.copy()))
+            decisions.append(dec)
+            rewards.append(torch.from_numpy(np.where(live, reward, 0.0).astype(np.float32)))  # a frozen env
+            dones.append(torch.from_numpy(ended & live))  # replays its last (successful) step: no reward again
+            n_execs.append(torch.from_numpy(np.where(live, n_exec, 0)))
+            episodes += [e for e, i in zip(finished, np.flatnonzero(ended)) if live[i]]
+            live &= ~ended
+            if not live.any():
+                break
+        self.prev_action.zero_(), self.prev_latent.zero_()
+        returns = torch.stack(rewards).sum(0).numpy()  # (N,) task return of each episode
+        adv, informative = rloo_advantages(returns, self.G)
+        valid = torch.stack(alive).float() * torch.from_numpy(informative).float()  # (T, N)
+        rollout = Rollout.stack(obs, decisions, rewards, dones, n_execs, self.tasks, torch.zeros(self.N), cfg)
+        rollout.valid = valid.to(rollout.values.device)
+        rollout.fixed_advantages = torch.from_numpy(adv).float()[None].expand_as(valid).to(rollout.values.device)
         return rollout, episodes, int(sum(int(n.sum()) for n in n_execs))
 
     def close(self) -> None:
