@@ -27,7 +27,9 @@ TEXT_BACKBONES = ("builtin", "hf-text")
 @dataclass
 class AVAConfig:
     # --- observation / action interface
-    cameras: tuple[str, ...] = ("corner2",)  # camera names; images arrive as observation.images.<cam>
+    # camera names; images arrive as observation.images.<cam>. corner2 alone gives no depth: adding the
+    # wrist-mounted behindGripper view took MT10 BC from 69% to 85% (push 0 -> 100%, docs/results.md)
+    cameras: tuple[str, ...] = ("corner2", "behindGripper")
     image_size: int = 64  # square image side the encoder expects (uint8 HxWx3 input)
     state_dim: int = 4  # proprioception size (Meta-World: hand xyz + gripper)
     action_dim: int = 4  # env action size
@@ -199,6 +201,7 @@ PRESETS: dict[str, dict] = {
     ),
     # The smallest model that runs the whole code path; for tests.
     "tiny": dict(
+        cameras=("corner2",),
         d_model=32,
         latent_dim=32,
         update_dim=8,

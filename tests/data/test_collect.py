@@ -30,7 +30,7 @@ class FakeExpert:
         if (slot.task, slot.index) in self.fail:
             atomic_write_text(slot.stem(work).with_suffix(".failed.json"), json.dumps({"failed_seeds": [1, 2, 3]}))
             return {"task": slot.task, "kept": False, "failed": 3, "frames": 30, "seconds": 0.0}
-        ep = synthetic_episode(slot.task, 6 + slot.index, image_size=cfg.image_size, seed=slot.index)
+        ep = synthetic_episode(slot.task, 6 + slot.index, cameras=cfg.cameras, image_size=cfg.image_size, seed=slot.index)
         ep.meta.update(attempts=1, failed_seeds="[]")
         write_shard(slot.stem(work), ep, metaworld_features(cfg.cameras, cfg.image_size))
         return {"task": slot.task, "kept": True, "failed": 0, "frames": ep.length, "seconds": 0.0}

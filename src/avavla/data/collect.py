@@ -37,7 +37,7 @@ class CollectConfig:
     out: str = "data/mt10"  # dataset folder to create
     workers: int = field(default_factory=lambda: os.cpu_count() or 1)  # worker processes; 0 = this process
     image_size: int = 64  # square camera image side in pixels
-    cameras: tuple[str, ...] = ("corner2",)  # cameras recorded as observation.images.<cam>
+    cameras: tuple[str, ...] = ("corner2", "behindGripper")  # recorded as observation.images.<cam> (AVAConfig's)
     seed: int = 0  # run seed; env seeds are derived from it, the slot and the attempt (expert.collection_seed)
     max_attempts: int = 3  # seeds tried per slot before the slot is given up and counted missing
     max_steps: int = 500  # expert steps before an attempt counts as failed
@@ -255,14 +255,14 @@ def parse_args(argv: list[str]) -> CollectConfig:
     p.add_argument("--out", help="dataset folder to create (required without --config)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="worker processes (0 = in-process)")
     p.add_argument("--image-size", type=int, help=f"default {defaults['image_size'].default}")
-    p.add_argument("--cameras", help="comma-separated camera names (default corner2)")
+    p.add_argument("--cameras", help="comma-separated camera names (default corner2,behindGripper)")
     p.add_argument("--seed", type=int, default=defaults["seed"].default)
     p.add_argument("--max-attempts", type=int, default=defaults["max_attempts"].default)
     p.add_argument("--max-steps", type=int, default=defaults["max_steps"].default)
     p.add_argument("--overwrite", action="store_true", help="replace a complete dataset at --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
-    base = {"suite": defaults["suite"].default, "out": None, "cameras": "corner2",
+    base = {"suite": defaults["suite"].default, "out": None, "cameras": ",".join(defaults["cameras"].default),
             "image_size": defaults["image_size"].default}
     if a.config:
         from avavla.training.config import TrainConfig
