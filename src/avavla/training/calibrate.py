@@ -255,14 +255,20 @@ def sweep(trace: DepthTrace, scores: torch.Tensor, taus: Iterable[float], min_st
           epsilon: float, n_exec: int, stride: int = 1) -> tuple[list[dict], dict[float, np.ndarray]]:
     """Per tau: mean exit iterations, action error at exit, risk P(dev > epsilon); and the error
     arrays of the thinned rows the LTT test counts."""
+    return _sweep(trace, "tau", taus, lambda tau: exit_depths(scores, tau, min_steps), epsilon, n_exec, stride)
+
+
+def _sweep(trace: DepthTrace, name: str, thresholds: Iterable[float], depths, epsilon: float, n_exec: int,
+           stride: int) -> tuple[list[dict], dict[float, np.ndarray]]:
+    """One row per threshold t of an exit rule whose exit depths are depths(t) (N,)."""
     rows, errors = [], {}
     error = trace.error  # (N, K)
     tested = risk_rows(trace, stride)
-    for tau in taus:
-        depth = exit_depths(scores, tau, min_steps)
+    for t in thresholds:
+        depth = depths(t)
         exceeded = deviation(trace, depth, n_exec) > epsilon
-        errors[float(tau)] = exceeded[tested].cpu().numpy()
-        rows.append({"tau": float(tau), "mean_steps": depth.float().mean().item(),
+        errors[float(t)] = exceeded[tested].cpu().numpy()
+        rows.append({name: float(t), "mean_steps": depth.float().mean().item(),
                      "action_error": error[torch.arange(len(depth)), depth - 1].mean().item(),
                      "risk": exceeded.float().mean().item()})
     return rows, errors
@@ -284,16 +290,8 @@ def agreement_depths(trace: DepthTrace, eta: float, min_steps: int, n_exec: int)
 def agreement_sweep(trace: DepthTrace, etas: Iterable[float], min_steps: int, epsilon: float, n_exec: int,
                     stride: int) -> tuple[list[dict], dict[float, np.ndarray]]:
     """The sweep of `sweep` for the agreement rule, threshold eta instead of tau (compared in calibration.json)."""
-    rows, errors, error = [], {}, trace.error
-    tested = risk_rows(trace, stride)
-    for eta in etas:
-        depth = agreement_depths(trace, eta, min_steps, n_exec)
-        exceeded = deviation(trace, depth, n_exec) > epsilon
-        errors[float(eta)] = exceeded[tested].cpu().numpy()
-        rows.append({"eta": float(eta), "mean_steps": depth.float().mean().item(),
-                     "action_error": error[torch.arange(len(depth)), depth - 1].mean().item(),
-                     "risk": exceeded.float().mean().item()})
-    return rows, errors
+    return _sweep(trace, "eta", etas, lambda eta: agreement_depths(trace, eta, min_steps, n_exec), epsilon, n_exec,
+                  stride)
 
 
 def compare_agreement(val: DepthTrace, cfg: CalibrateConfig, min_steps: int, n_exec: int) -> dict:
