@@ -8,7 +8,11 @@ rejects combinations that cannot work, naming the values.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
+import math
+import types
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +26,14 @@ HISTORY_PARTS = ("action", "latent")
 # names of avavla.model.backbones' registries, checked here so a bad config fails before any build
 VISION_BACKBONES = ("cnn", "hf-siglip", "hf-dinov2", "hf-siglip-dinov2")
 TEXT_BACKBONES = ("builtin", "hf-text")
+# Upper bounds far above any sensible model (the paper preset's largest sizes are 224 px, 1024 wide, 32000
+# words): a corrupted or hand-edited config.json fails here instead of allocating terabytes or running a
+# billion reasoning iterations per control step.
+SIZE_LIMITS = {"image_size": 4096, "state_dim": 4096, "action_dim": 4096, "chunk_size": 1000, "max_steps": 1000,
+               "d_model": 65536, "latent_dim": 65536, "update_dim": 65536, "reasoning_width": 65536,
+               "gate_hidden": 65536, "head_hidden": 65536, "critic_hidden": 65536, "cnn_channels": 65536,
+               "reasoning_layers": 256, "reasoning_heads": 1024, "head_layers": 256, "text_layers": 256,
+               "vision_tokens_side": 256, "max_text_tokens": 8192, "vocab_size": 10_000_000, "n_bins": 65536}
 
 
 @dataclass
@@ -90,11 +102,13 @@ class AVAConfig:
     preset_name: str = "small"  # preset this config was built from (informational)
 
     def __post_init__(self) -> None:
+        _check_field_types(self)  # first: tuple("corner2") would split a string into letters
         self.cameras = tuple(self.cameras)
         self.history = tuple(self.history)
         self.cnn_channels = tuple(self.cnn_channels)
         if not self.cameras:
             raise ValueError("cameras=() is empty; give at least one camera name")
+        _check_sizes(self)  # before any arithmetic on them (reasoning_width % reasoning_heads)
         if self.n_action_steps > self.chunk_size:
             raise ValueError(f"n_action_steps={self.n_action_steps} > chunk_size={self.chunk_size}")
         if not 1 <= self.min_steps <= self.max_steps:
@@ -124,11 +138,6 @@ class AVAConfig:
             lookup("readout", self.readout, dict.fromkeys(READOUTS))
         if self.dtype not in ("float32", "bfloat16", "float16"):
             raise ValueError(f"dtype={self.dtype!r}; expected 'float32', 'bfloat16' or 'float16'")
-        positive = ("image_size", "state_dim", "action_dim", "chunk_size", "n_action_steps", "d_model",
-                    "latent_dim", "update_dim", "reasoning_layers", "head_layers", "vision_tokens_side")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         if self.image_size < 2 ** len(self.cnn_channels):
             raise ValueError(
                 f"image_size={self.image_size} is too small for {len(self.cnn_channels)} stride-2 conv layers"
@@ -146,6 +155,8 @@ class AVAConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> AVAConfig:
+        if not isinstance(data, dict):
+            raise ValueError(f"a model config must be a JSON object of fields; got {type(data).__name__}")
         fields = {f.name for f in dataclasses.fields(cls)}
         if "preset" in data:  # checkpoints written before the field was renamed preset_name
             data = {**{k: v for k, v in data.items() if k != "preset"}, "preset_name": data["preset"]}
@@ -172,6 +183,48 @@ class AVAConfig:
         """Number of tokens in o~: vision per camera, text, state, history."""
         vision = len(self.cameras) * self.vision_tokens_side**2
         return vision + self.max_text_tokens + 1 + (1 if self.history else 0)
+
+
+def _type_ok(value: object, hint: object) -> bool:
+    """Is value of the annotated type, as JSON gives it? int excludes bool, float accepts int, tuples lists."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_ok(value, a) for a in args)
+    if origin is tuple:  # tuple[X, ...]
+        return isinstance(value, (list, tuple)) and all(_type_ok(v, args[0]) for v in value)
+    if hint is type(None):
+        return value is None
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    return isinstance(value, hint)
+
+
+def _check_sizes(cfg: AVAConfig) -> None:
+    positive = ("image_size", "state_dim", "action_dim", "chunk_size", "n_action_steps", "d_model",
+                "latent_dim", "update_dim", "reasoning_layers", "reasoning_heads", "head_layers", "vision_tokens_side")
+    for name in positive:
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"{name}={getattr(cfg, name)} must be >= 1")
+    for name, limit in SIZE_LIMITS.items():
+        value = getattr(cfg, name)
+        if (max(value, default=0) if isinstance(value, tuple) else value) > limit:
+            raise ValueError(f"{name}={value} is absurdly large; expected at most {limit}")
+
+
+@functools.cache
+def _field_hints(cls: type) -> dict:
+    return typing.get_type_hints(cls)  # the annotations are strings (from __future__ import annotations)
+
+
+def _check_field_types(cfg: AVAConfig) -> None:
+    hints = _field_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if not _type_ok(value, hints[f.name]):
+            expected = f.type + (" (finite)" if "float" in f.type else "")
+            raise ValueError(f"config field {f.name!r}: expected {expected}; got {value!r} ({type(value).__name__})")
 
 
 # Fields added after checkpoints were first written, with the behaviour those checkpoints had.

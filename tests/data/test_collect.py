@@ -113,3 +113,44 @@ def test_command_line_flags(tmp_path):
                                   "--episodes-per-task", "2", "--workers", "0", "--image-size", "32", "--seed", "3"])
     assert cfg.tasks == ["reach-v3"] and cfg.cameras == ("corner2", "topview")
     assert (cfg.episodes_per_task, cfg.workers, cfg.image_size, cfg.seed) == (2, 0, 32, 3)
+
+
+# ---- only what collect made is reused or deleted (issue 10) -------------------------------------
+
+def test_an_unmarked_partial_folder_is_refused_untouched(tmp_path, monkeypatch):
+    work = tmp_path / "ds.partial"
+    (work / "shards").mkdir(parents=True)
+    (work / "thesis.tex").write_text("years of work")
+    (work / "collect_config.json").write_text("{}")  # not even the old key file makes it ours
+    monkeypatch.setattr(collect_mod, "run_slot", FakeExpert())
+    with pytest.raises(FileExistsError, match=r"ds.partial exists but was not made by avavla collect.*nothing was"):
+        collect(_cfg(tmp_path))
+    assert (work / "thesis.tex").read_text() == "years of work"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds.partial"]
+
+
+def test_the_work_folder_carries_its_marker(tmp_path, monkeypatch):
+    cfg = _cfg(tmp_path)
+    monkeypatch.setattr(collect_mod, "run_slot", FakeExpert(die_after=1))
+    with pytest.raises(KeyboardInterrupt):
+        collect(cfg)
+    marker = tmp_path / "ds.partial" / collect_mod.WORK_MARKER
+    assert json.loads(marker.read_text()) == json.loads(json.dumps(cfg.resume_key()))
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no half-made folder left
+
+
+@pytest.mark.parametrize("name", ["ds[12]", "d*", "ds?"])
+def test_glob_characters_in_out_touch_no_other_folder(tmp_path, monkeypatch, name):
+    bystanders = ["ds1.tmp-deadbeef", "ds.tmp-deadbeef", "dx.tmp-01234567", "ds2.partial"]
+    for b in bystanders:
+        (tmp_path / b).mkdir()
+        (tmp_path / b / "keep").write_text("mine")
+    monkeypatch.setattr(collect_mod, "run_slot", FakeExpert(die_after=1))
+    with pytest.raises(KeyboardInterrupt):
+        collect(_cfg(tmp_path, out=str(tmp_path / name)))
+    (tmp_path / f"{name}.tmp-0badcafe").mkdir()  # a finalize killed before its rename: this one is ours
+    monkeypatch.setattr(collect_mod, "run_slot", FakeExpert())
+    collect(_cfg(tmp_path, out=str(tmp_path / name)))
+    assert load_meta(tmp_path / name).info["total_episodes"] == 6
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(bystanders + [name])
+    assert all((tmp_path / b / "keep").read_text() == "mine" for b in bystanders)

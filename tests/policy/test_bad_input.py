@@ -105,3 +105,103 @@ def test_default_config_serialises():
     cfg = AVAConfig()
     assert cfg.preset_name == "small"
     assert AVAConfig.from_dict(__import__("json").loads(__import__("json").dumps(cfg.to_dict()))) == cfg
+
+
+# ---- finite but huge inputs, and a model that answers NaN (issue 10) ----------------------------
+
+STATS = {"observation.state": {"mean": [0.1, 0.6, 0.2, 0.5], "std": [0.1, 0.1, 0.1, 0.4]},
+         "action": {"min": [-1.0, -1.0, -1.0, -1.0], "max": [1.0, 0.5, 1.0, 1.0]}}
+
+
+def history_policy(seed: int = 0) -> AVAPolicy:
+    torch.manual_seed(seed)
+    return AVAPolicy(AVAConfig.preset("tiny", history=("action", "latent")), stats=STATS).eval()
+
+
+def _history(policy) -> dict:
+    return {k: v.clone() for k, v in policy._history.items()}
+
+
+S, A, Z = "observation.state", "observation.prev_action", "observation.prev_latent"
+
+
+@pytest.mark.parametrize("key,value,match", [
+    (S, np.full(4, 1e30, np.float32), r"'observation.state'\[0\]=1e\+30.*accepted range \[-109.9, 110.1\]"),
+    (S, np.full(4, 1e300, np.float64), r"'observation.state' has values beyond float32's range"),
+    (S, np.array([0.1, 0.6, 0.2, 1e4], np.float32), r"'observation.state'\[3\]=1e\+04.*\[-409.5, 410.5\]"),
+    (A, np.full(4, 1e300, np.float64), r"'observation.prev_action' has values beyond float32"),
+    (A, np.array([0, 1e30, 0, 0], np.float32), r"'observation.prev_action'\[1\]=1e\+30.*\[-2.5, 2\]"),
+    (A, np.array([0, 0, 3.5, 0], np.float32), r"'observation.prev_action'\[2\].*\[-3, 3\]"),
+    (Z, np.full(32, 1e30, np.float32), r"'observation.prev_latent'\[0\]=1e\+30.*\[-1e\+04, 1e\+04\]"),
+])
+def test_huge_inputs_are_refused_and_change_nothing(key, value, match):
+    policy = history_policy()
+    policy.infer(fake_obs(policy.config, seed=1))
+    before = _history(policy)
+    with pytest.raises(ValueError, match=match):
+        policy.infer({**fake_obs(policy.config, seed=2), key: value})
+    assert all(torch.equal(before[k], policy._history[k]) for k in before)
+
+
+def test_float64_beyond_float32_is_refused_without_stats(policy):
+    obs = fake_obs(policy.config)
+    obs["observation.state"] = np.array([0.0, 1e300, 0.0, 0.0])
+    with pytest.raises(ValueError, match="'observation.state' has values beyond float32's range"):
+        policy.infer(obs)
+
+
+def test_in_range_values_and_the_zero_placeholder_are_accepted():
+    policy = history_policy()
+    edge = np.array([-2.9, 1.9, 2.9, 0.0], np.float32)  # inside [min - span, max + span]
+    out = policy.infer({**fake_obs(policy.config), "observation.prev_action": edge})
+    assert np.isfinite(out["actions"]).all()
+    narrow = AVAPolicy(AVAConfig.preset("tiny", history=("action",)),
+                       stats={**STATS, "action": {"min": [0.5] * 4, "max": [0.6] * 4}}).eval()
+    narrow.infer({**fake_obs(narrow.config), "observation.prev_action": np.zeros(4, np.float32)})  # episode start
+
+
+def test_a_valid_request_after_a_refused_one_gets_the_fresh_answer():
+    fresh = history_policy()
+    first, second = fake_obs(fresh.config, seed=1), fake_obs(fresh.config, seed=2)
+    fresh.infer(first)
+    want = fresh.infer(second)["actions"]
+    policy = history_policy()
+    policy.infer(first)
+    for bad in (np.full(4, 1e30, np.float32), np.full(4, 1e300)):
+        with pytest.raises(ValueError, match="observation.state"):
+            policy.infer({**second, "observation.state": bad})
+    np.testing.assert_array_equal(policy.infer(second)["actions"], want)
+
+
+@pytest.mark.parametrize("param", ["model.action_head.trunk.0.weight", "model.init.0.bias"])
+def test_nan_weights_raise_instead_of_answering(param):
+    first, second = fake_obs(AVAConfig.preset("tiny"), seed=1), fake_obs(AVAConfig.preset("tiny"), seed=2)
+    fresh = history_policy()
+    fresh.infer(first)
+    want = fresh.infer(second)["actions"]
+    policy = history_policy()
+    policy.infer(first)
+    before, weight = _history(policy), dict(policy.named_parameters())[param]
+    saved = weight.detach().clone()
+    with torch.no_grad():
+        weight.fill_(float("nan"))
+    policy.model.invalidate_inference_cache()
+    with pytest.raises(RuntimeError, match="non-finite actions"):
+        policy.infer(second)
+    with pytest.raises(RuntimeError, match="non-finite actions"):
+        policy.select_action(fake_obs(policy.config, 1, seed=2))
+    assert before.keys() == policy._history.keys() and len(policy._queue) == 0
+    assert all(torch.equal(before[k], policy._history[k]) for k in before)
+    with torch.no_grad():  # repaired, it answers as if the failed calls never happened
+        weight.copy_(saved)
+    policy.model.invalidate_inference_cache()
+    np.testing.assert_array_equal(policy.infer(second)["actions"], want)
+
+
+def test_training_batch_with_huge_state_fails():
+    policy = AVAPolicy(AVAConfig.preset("tiny", history=("action",)), stats=STATS)  # demos carry no latent
+    batch = fake_obs(policy.config, 2, with_action=True)
+    policy(batch)  # in range: trains
+    batch["observation.state"] = np.full((2, 4), 1e30, np.float32)
+    with pytest.raises(ValueError, match="'observation.state'.*outside the accepted range"):
+        policy(batch)

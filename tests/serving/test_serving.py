@@ -181,3 +181,69 @@ def test_client_timeout_closes_the_out_of_step_connection(policy, monkeypatch):
             client.infer(_obs(policy.config, 1))
         with pytest.raises(Exception):  # noqa: B017 - any use of the closed connection fails
             client.reset()
+
+
+# ---- huge inputs and a model that answers NaN never reach a stream's history (issue 10) -------
+
+STATS = {"observation.state": {"mean": [0.1, 0.6, 0.2, 0.5], "std": [0.1, 0.1, 0.1, 0.4]},
+         "action": {"min": [-1.0, -1.0, -1.0, -1.0], "max": [1.0, 0.5, 1.0, 1.0]}}
+
+
+def _stats_policy(nan_param: str | None = None) -> AVAPolicy:
+    torch.manual_seed(0)
+    p = AVAPolicy(AVAConfig.preset("tiny", history=("action", "latent")), stats=STATS).eval()
+    if nan_param is not None:
+        with torch.no_grad():
+            dict(p.named_parameters())[nan_param].fill_(float("nan"))
+        p.model.invalidate_inference_cache()
+    return p
+
+
+def _stream_after(policy, batcher, seeds) -> ClientState:
+    state = ClientState()
+    for s in seeds:
+        batcher.submit(_obs(policy.config, s), state).result(timeout=30)
+    return state
+
+
+@pytest.mark.parametrize("key,value", [("observation.state", np.full(4, 1e30, np.float32)),
+                                       ("observation.state", np.full(4, 1e300)),
+                                       ("observation.prev_action", np.full(4, 1e300)),
+                                       ("observation.prev_action", np.full(4, 1e30, np.float32)),
+                                       ("observation.prev_latent", np.full(32, 1e30, np.float32))])
+def test_batcher_refuses_huge_values_and_the_stream_goes_on_unchanged(key, value):
+    policy = _stats_policy()
+    with DynamicBatcher(policy, max_wait_ms=0.0) as batcher:
+        state = _stream_after(policy, batcher, (1,))
+        before = (state.prev_action.clone(), state.prev_latent.clone(), state.requests)
+        with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+            batcher.submit({**_obs(policy.config, 2), key: value}, state)
+        assert torch.equal(state.prev_action, before[0]) and torch.equal(state.prev_latent, before[1])
+        assert state.requests == before[2]
+        got = batcher.submit(_obs(policy.config, 2), state).result(timeout=30)["actions"]
+        fresh = _stream_after(policy, batcher, (1,))
+        want = batcher.submit(_obs(policy.config, 2), fresh).result(timeout=30)["actions"]
+    np.testing.assert_array_equal(got, want)
+
+
+def test_a_nan_model_answers_an_error_and_keeps_the_stream():
+    from avavla.serving.client import PolicyClient, ServerError
+    from avavla.serving.server import PolicyServer
+
+    healthy, broken = _stats_policy(), _stats_policy(nan_param="model.action_head.trunk.0.weight")
+    with DynamicBatcher(healthy, max_wait_ms=0.0) as batcher:
+        state = _stream_after(healthy, batcher, (1, 2))
+    before = (state.prev_action.clone(), state.prev_latent.clone(), state.requests)
+    with DynamicBatcher(broken, max_wait_ms=0.0) as batcher:
+        with pytest.raises(RuntimeError, match="non-finite actions"):
+            batcher.submit(_obs(broken.config, 3), state).result(timeout=30)
+    assert torch.equal(state.prev_action, before[0]) and torch.equal(state.prev_latent, before[1])
+    assert state.requests == before[2]
+
+    with PolicyServer(broken, port=0, max_wait_ms=0.0) as server:
+        with PolicyClient(port=server.bound_port) as client:
+            for _ in range(2):  # the connection and the server survive
+                with pytest.raises(ServerError, match="internal error: RuntimeError: .*non-finite actions"):
+                    client.infer(_obs(broken.config, 3))
+            with pytest.raises(ServerError, match=r"ValueError: 'observation.state'\[0\]=1e\+30"):
+                client.infer({**_obs(broken.config, 3), "observation.state": np.full(4, 1e30, np.float32)})

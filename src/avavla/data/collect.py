@@ -15,7 +15,9 @@ import argparse
 import json
 import multiprocessing as mp
 import os
+import re
 import shutil
+import tempfile
 import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -140,27 +142,60 @@ def _run_slot_star(args) -> dict:
 
 # ---- orchestration ----------------------------------------------------------------------------
 
+WORK_MARKER = ".avavla-collect"  # in each <out>.partial this command made, holding its resume key
+
+
 def prepare_workdir(cfg: CollectConfig) -> Path | None:
-    """The `<out>.partial` folder to work in (kept if resumable), or None if `out` is already done."""
+    """The `<out>.partial` folder to work in (kept if resumable), or None if `out` is already done.
+
+    Only what this command made is reused or deleted: a `<out>.partial` without the marker file is
+    refused untouched, and no user-given name is used as a glob pattern (a "[" or "*" in --out matched
+    other folders).
+    """
     out = Path(cfg.out)
-    for stale in out.parent.glob(f"{out.name}.tmp-*"):  # a finalize killed before its rename
-        shutil.rmtree(stale, ignore_errors=True)
+    work = out.with_name(out.name + ".partial")
+    if work.exists() and not (work / WORK_MARKER).is_file():
+        raise FileExistsError(f"{work} exists but was not made by avavla collect (no {WORK_MARKER} file in it); "
+                              f"nothing was deleted: move it away or pick another --out")
+    if work.exists():
+        _remove_stale_finalize(out)
     if out.exists():
         if not (out / "meta" / "info.json").is_file():
             raise FileExistsError(f"{out} exists but is not a dataset (no meta/info.json); remove it or pick another --out")
         if not cfg.overwrite:
             return None
         shutil.rmtree(out)
-    work = out.with_name(out.name + ".partial")
-    key_file = work / "collect_config.json"
-    if work.exists() and (not key_file.is_file() or json.loads(key_file.read_text()) != cfg.resume_key()):
+    if work.exists() and _read_resume_key(work) != cfg.resume_key():
         print(f"{work}: left by a run with other settings; starting over")
         shutil.rmtree(work)
-    work.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(key_file, json.dumps(cfg.resume_key(), indent=2))
+    if not work.exists():
+        _make_workdir(work, cfg.resume_key())
     for partial in work.glob("shards/*/*.partial*"):  # files a killed worker was writing
         partial.unlink()
     return work
+
+
+def _read_resume_key(work: Path) -> dict | None:
+    try:
+        return json.loads((work / WORK_MARKER).read_text())
+    except ValueError:
+        return None  # unreadable: treated as other settings (the folder is still ours)
+
+
+def _make_workdir(work: Path, key: dict) -> None:
+    """Created with its marker in one rename, so a kill never leaves an unmarked folder of ours behind."""
+    work.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=work.parent, prefix=f".{work.name}.new-"))
+    atomic_write_text(tmp / WORK_MARKER, json.dumps(key, indent=2))
+    os.replace(tmp, work)
+
+
+def _remove_stale_finalize(out: Path) -> None:
+    """writer.finalize's `<out>.tmp-<8 hex>` folder, left when a kill fell before its rename."""
+    stale = re.compile(re.escape(out.name) + r"\.tmp-[0-9a-f]{8}")
+    for path in out.parent.iterdir():
+        if stale.fullmatch(path.name) and path.is_dir():
+            shutil.rmtree(path)
 
 
 def _run_pending(pending: list[Slot], cfg: CollectConfig, work: Path) -> list[dict]:

@@ -50,11 +50,28 @@ class DatasetMeta:
         return float(self.info["fps"])
 
     def data_file(self, chunk_index: int, file_index: int) -> Path:
-        return self.root / self.info["data_path"].format(chunk_index=chunk_index, file_index=file_index)
+        return inside_root(self.root, "data_path", self.info["data_path"], chunk_index=chunk_index,
+                           file_index=file_index)
 
     def video_file(self, key: str, chunk_index: int, file_index: int) -> Path:
-        template = self.info.get("video_path") or VIDEO_PATH
-        return self.root / template.format(video_key=key, chunk_index=chunk_index, file_index=file_index)
+        return inside_root(self.root, "video_path", self.info.get("video_path") or VIDEO_PATH, video_key=key,
+                           chunk_index=chunk_index, file_index=file_index)
+
+
+def inside_root(root: Path, field: str, template: object, **names) -> Path:
+    """info.json's path template filled in, refused unless it resolves inside the dataset root: a
+    downloaded dataset whose data_path is "../../x" or "/etc/x" must not read files elsewhere."""
+    info_path = root / INFO_PATH
+    if not isinstance(template, str):
+        raise dataset_error(info_path, field, template, "a relative path template (string)")
+    try:
+        relative = template.format(**names)
+    except (KeyError, IndexError, ValueError, AttributeError) as e:
+        raise dataset_error(info_path, field, template, f"a template over {sorted(names)} ({e!r})") from e
+    resolved = (root / relative).resolve()  # follows "..", and symlinks too
+    if Path(relative).is_absolute() or not resolved.is_relative_to(root.resolve()):
+        raise dataset_error(info_path, field, template, f"a path inside the dataset root {root} (gives {resolved})")
+    return root / relative
 
 
 def dataset_error(path: Path | str, field: str, found: object, expected: object) -> ValueError:
@@ -77,6 +94,10 @@ def read_info(root: Path) -> dict:
             raise dataset_error(path, field, "nothing", "a value (LeRobot v3 info.json)")
     if not str(info["codebase_version"]).startswith("v3"):
         raise dataset_error(path, "codebase_version", info["codebase_version"], f"{CODEBASE_VERSION!r}")
+    # the first files, so a template that leaves the root fails here rather than at the first batch
+    inside_root(root, "data_path", info["data_path"], chunk_index=0, file_index=0)
+    if info.get("video_path"):
+        inside_root(root, "video_path", info["video_path"], video_key="key", chunk_index=0, file_index=0)
     return info
 
 

@@ -47,7 +47,29 @@ def check_vector(batch: dict, key: str, dim: int, batched: bool) -> torch.Tensor
         raise ValueError(f"{key!r}: expected {expected}; got {_describe(batch[key])}")
     if not torch.isfinite(x).all():
         raise ValueError(f"{key!r} contains NaN or inf: {x.tolist()}")
-    return x.float()
+    x32 = x.float()
+    if not torch.isfinite(x32).all():  # a finite float64 such as 1e300 is inf in float32 (issue 10)
+        raise ValueError(f"{key!r} has values beyond float32's range (|x| > 3.4e38): {x.tolist()}")
+    return x32
+
+
+# Bounds on inputs, far beyond any training data: finite but huge values (a state of 1e30) overflowed
+# inside the encoder and came back as NaN actions that then stuck in the carried history (issue 10).
+STATE_BOUND = 1e3  # |x - mean| <= STATE_BOUND * (std + STATE_STD_FLOOR) for observation.state
+# a dimension the demonstrations held constant (std ~0: the gripper in a few-task dataset) still admits
+# +-10 units around its mean: values that differ from the data are not the overflow this guards against
+STATE_STD_FLOOR = 0.01
+ACTION_MARGIN = 1.0  # prev_action may leave the stats' [min, max] by this many spans (max - min) each side
+LATENT_BOUND = 1e4  # |z| of prev_latent: the GRU update keeps z near (-1, 1) (model/transition.py)
+
+
+def out_of_range_error(key: str, x: torch.Tensor, bad: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                       why: str) -> ValueError:
+    """Names the first offending entry of x (B, D) and the accepted range of its column."""
+    row, col = (int(i) for i in bad.nonzero()[0])
+    return ValueError(f"{key!r}[{col}]={float(x[row, col]):.4g} (sample {row}) is outside the accepted range "
+                      f"[{float(lo[col]):.4g}, {float(hi[col]):.4g}] ({why}); values this far from the training "
+                      f"data overflow into NaN actions")
 
 
 def check_tasks(batch: dict, batched: bool, batch_size: int) -> list[str]:

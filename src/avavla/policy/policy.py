@@ -12,6 +12,7 @@ steps, device placement and checkpoints; the nn.Modules own tensors.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import time
 from collections import deque
@@ -19,16 +20,25 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
 from avavla.config import AVAConfig
 from avavla.model.ava import AVAModel, ReasoningContext, ReasoningResult
-from avavla.policy.inputs import check_observation, is_batched
-from avavla.policy.normalize import Normalizer
+from avavla.policy.inputs import (ACTION_MARGIN, LATENT_BOUND, STATE_BOUND, STATE_STD_FLOOR, check_observation, is_batched,
+                                  out_of_range_error)
+from avavla.policy.normalize import EPS, Normalizer
 from avavla.utils.io import atomic_dir
 
 CONFIG_NAME, WEIGHTS_NAME, STATS_NAME = "config.json", "model.safetensors", "stats.json"
+PREV_ACTION, PREV_LATENT = "observation.prev_action", "observation.prev_latent"
+NON_FINITE = "the model produced non-finite actions or latents (NaN or inf)"
+
+
+def non_finite_rows(actions: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """(B,) True where a sample's action chunk (B, H, A) or latent (B, Dz) holds NaN or inf."""
+    return ~(torch.isfinite(actions).flatten(1).all(1) & torch.isfinite(z).flatten(1).all(1))
 
 
 class AVAPolicy(nn.Module):
@@ -74,8 +84,8 @@ class AVAPolicy(nn.Module):
     def _history_vector(self, obs: dict, B: int, carried: bool) -> torch.Tensor | None:
         """[normalised a_{t-1}; z_{t-1}] from the batch, else (inference) the carried history."""
         parts = []
-        for part, key, dim in (("action", "observation.prev_action", self.config.action_dim),
-                               ("latent", "observation.prev_latent", self.config.latent_dim)):
+        for part, key, dim in (("action", PREV_ACTION, self.config.action_dim),
+                               ("latent", PREV_LATENT, self.config.latent_dim)):
             if part not in self.config.history:
                 continue
             x = obs.get(key)
@@ -86,8 +96,46 @@ class AVAPolicy(nn.Module):
             if x is None:
                 raise ValueError(f"missing key {key!r}: history={self.config.history} needs it in training batches")
             x = x.to(self.device)
+            self._check_history(key, x)
             parts.append(self.normalizer.action(x) if part == "action" else x)
         return torch.cat(parts, dim=-1) if parts else None
+
+    # ------------------------------------------------------------------ input ranges
+    def check_range(self, obs: dict) -> None:
+        """Refuse a validated observation (inputs.check_observation) whose state or history lies far outside
+        what the normalisation stats allow; encode() checks the same, the batcher calls this on submit."""
+        self._check_state(obs["state"])
+        for key in (PREV_ACTION, PREV_LATENT):
+            if key in obs:
+                self._check_history(key, obs[key])
+
+    def _check_state(self, x: torch.Tensor) -> None:
+        norm = self.normalizer
+        if not norm.has_stats:  # without stats nothing says what is far (a fresh model, a protocol test)
+            return
+        mean, width = norm.state_mean.to(x.device), STATE_BOUND * (norm.state_std.to(x.device) + STATE_STD_FLOOR)
+        bad = ~((x - mean).abs() <= width)  # NaN counts as bad
+        if bad.any():
+            raise out_of_range_error("observation.state", x, bad, mean - width, mean + width,
+                                     f"the stats' mean +- {STATE_BOUND:g} (std + {STATE_STD_FLOOR:g})")
+
+    def _check_history(self, key: str, x: torch.Tensor) -> None:
+        if key == PREV_LATENT:
+            bad = ~(x.abs() <= LATENT_BOUND)
+            if bad.any():
+                raise out_of_range_error(key, x, bad, torch.full_like(x[0], -LATENT_BOUND),
+                                         torch.full_like(x[0], LATENT_BOUND), "latents stay near (-1, 1)")
+            return
+        norm = self.normalizer
+        if not norm.has_stats:
+            return
+        span = (norm.action_max - norm.action_min).clamp_min(EPS)
+        lo = (norm.action_min - ACTION_MARGIN * span).to(x.device)
+        hi = (norm.action_max + ACTION_MARGIN * span).to(x.device)
+        bad = ~((x >= lo) & (x <= hi)) & (x != 0)  # 0 is "no previous action" (an episode's first step)
+        if bad.any():
+            raise out_of_range_error(key, x, bad, lo, hi,
+                                     f"the stats' action min/max widened by {ACTION_MARGIN:g} x (max - min), or 0")
 
     def encode(self, obs: dict, carried: bool) -> ReasoningContext:
         """psi on a validated observation (inputs.check_observation) -> the reasoning context.
@@ -97,7 +145,9 @@ class AVAPolicy(nn.Module):
         """
         dev = self.device
         images = [img.to(dev, non_blocking=True) for img in obs["images"]]
-        state = self.normalizer.state(obs["state"].to(dev)).to(self.model.init[0].weight.dtype)
+        raw_state = obs["state"].to(dev)
+        self._check_state(raw_state)  # here, not only in infer: a training batch with bad values fails too
+        state = self.normalizer.state(raw_state).to(self.model.init[0].weight.dtype)
         history = self._history_vector(obs, state.shape[0], carried)
         history = None if history is None else history.to(state.dtype)
         return self.model.context(self.model.encoder(images, state, obs["tasks"], history))
@@ -172,9 +222,12 @@ class AVAPolicy(nn.Module):
             torch.cuda.synchronize()
         timing["head_ms"] = 1e3 * (time.perf_counter() - t1)
         timing["infer_ms"] = 1e3 * (time.perf_counter() - t0)
+        bad = non_finite_rows(chunk, result.z.float())
+        if bad.any():  # before any state changes: one bad answer must not poison the next call's history
+            raise RuntimeError(f"{NON_FINITE} for samples {bad.nonzero().flatten().tolist()}; nothing is returned "
+                               f"and the carried history is unchanged (corrupt weights? from_pretrained checks them)")
         # h_{t-1} for the next control step: the last action the caller executes, and z_final
-        self._history = {"observation.prev_action": chunk[:, n_executed - 1].cpu(),
-                         "observation.prev_latent": result.z.float().cpu()}
+        self._history = {PREV_ACTION: chunk[:, n_executed - 1].cpu(), PREV_LATENT: result.z.float().cpu()}
         self.last_info = {"reasoning_steps": result.steps.cpu(), "exit_scores": result.exit_scores.cpu(), "timing": timing}
         self.usage["control_steps"] += int(result.steps.numel())
         self.usage["reasoning_iterations"] += int(result.steps.sum())
@@ -212,8 +265,8 @@ class AVAPolicy(nn.Module):
         preds = torch.stack([c[:, n - 1 - j] for j, c in enumerate(self._chunks)])  # (n, B, A)
         w = torch.exp(-self.config.temporal_ensemble * torch.arange(n, dtype=preds.dtype))  # (n,) ACT eq.
         action = (preds * (w / w.sum())[:, None, None]).sum(0)  # (B, A)
-        if "observation.prev_action" in self._history:
-            self._history["observation.prev_action"] = action.cpu()  # what is executed, not the newest plan
+        if PREV_ACTION in self._history:
+            self._history[PREV_ACTION] = action.cpu()  # what is executed, not the newest plan
         return action
 
     def infer(self, obs: dict) -> dict:
@@ -221,7 +274,8 @@ class AVAPolicy(nn.Module):
 
         Returns actions (chunk, A) or (B, chunk, A), reasoning_steps, exit_scores and timing (ms).
         The next call's history assumes the caller executed the first `n_action_steps` actions; a
-        client that executes another number passes "observation.prev_action" itself.
+        client that executes another number passes "observation.prev_action" itself. Inputs far outside
+        the stats' range raise ValueError; a non-finite answer raises RuntimeError and changes nothing.
         """
         batched = is_batched(obs, self.config)
         chunk = self._predict(check_observation(obs, self.config, batched=batched), self.config.n_action_steps)
@@ -236,28 +290,98 @@ class AVAPolicy(nn.Module):
 
     # ------------------------------------------------------------------ checkpoints
     def save_pretrained(self, directory: str | Path) -> Path:
-        """config.json + model.safetensors (weights and normalisation stats) + stats.json, atomically."""
+        """config.json + model.safetensors (weights and normalisation stats) + stats.json, atomically.
+
+        stats.json has the stats in readable form and, under "model.safetensors", that file's sha256
+        and size: from_pretrained refuses weights overwritten or truncated since (issue 10).
+        """
         directory = Path(directory)
         with atomic_dir(directory) as tmp:
             self.config.save(tmp / CONFIG_NAME)
             state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
             save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "avavla": "AVAPolicy"})
-            (tmp / STATS_NAME).write_text(json.dumps(self.normalizer.to_stats(), indent=2) + "\n")
+            stats = {**self.normalizer.to_stats(), WEIGHTS_NAME: _file_digest(tmp / WEIGHTS_NAME)}
+            (tmp / STATS_NAME).write_text(json.dumps(stats, indent=2) + "\n")
         return directory
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, **overrides) -> AVAPolicy:
-        """Load a folder written by save_pretrained; overrides replace config fields (e.g. device="cuda")."""
+        """Load a folder written by save_pretrained; overrides replace config fields (e.g. device="cuda").
+
+        Refuses, naming the file and field: a config.json that is not valid JSON or has fields of the
+        wrong type or absurd size, weights whose sha256 differs from stats.json's, a truncated or
+        unreadable model.safetensors, and NaN/inf in any weight or normalisation statistic. Folders
+        written before the sha256 was recorded load without that one check.
+        """
         directory = Path(directory)
         for name in (CONFIG_NAME, WEIGHTS_NAME):
             if not (directory / name).is_file():
                 raise ValueError(f"{directory}: missing {name}; expected a folder written by AVAPolicy.save_pretrained")
-        config = AVAConfig.load(directory / CONFIG_NAME).with_overrides(overrides)
+        config = _load_config(directory / CONFIG_NAME).with_overrides(overrides)
+        digest = _check_stats_json(directory / STATS_NAME)
+        state = _load_weights(directory / WEIGHTS_NAME, digest, directory / STATS_NAME)
         policy = cls(config)
-        state = load_file(str(directory / WEIGHTS_NAME))
-        missing, unexpected = policy.load_state_dict(state, strict=False)
+        try:
+            missing, unexpected = policy.load_state_dict(state, strict=False)
+        except RuntimeError as e:  # shape mismatches
+            raise ValueError(f"{directory / WEIGHTS_NAME} does not match {directory / CONFIG_NAME}: {e}") from e
         if missing or unexpected:
             raise ValueError(f"{directory / WEIGHTS_NAME} does not match the config: missing {missing[:5]}, "
                              f"unexpected {unexpected[:5]}")
         policy.to(config.device)
         return policy
+
+
+def _file_digest(path: Path) -> dict:
+    with path.open("rb") as f:
+        return {"sha256": hashlib.file_digest(f, "sha256").hexdigest(), "bytes": path.stat().st_size}
+
+
+def _load_config(path: Path) -> AVAConfig:
+    try:
+        return AVAConfig.load(path)
+    except (ValueError, TypeError) as e:  # JSONDecodeError is a ValueError
+        raise ValueError(f"{path}: not a valid AVAConfig: {e}") from e
+
+
+def _check_stats_json(path: Path) -> dict | None:
+    """The weights' recorded digest, after checking that every statistic is finite (the stats that
+    act are the copies inside model.safetensors, checked too; a NaN here means the run went wrong)."""
+    if not path.is_file():
+        return None
+    try:
+        stats = json.loads(path.read_text())
+        digest = stats.pop(WEIGHTS_NAME, None)
+        fields = {f"{key}.{name}": torch.as_tensor(values, dtype=torch.float64)
+                  for key, st in stats.items() for name, values in st.items()}
+        if digest is not None:
+            digest = {"sha256": str(digest["sha256"]), "bytes": int(digest["bytes"])}
+    except (ValueError, TypeError, AttributeError, KeyError) as e:
+        raise ValueError(f"{path}: expected {{feature: {{stat: [numbers]}}, {WEIGHTS_NAME!r}: {{'sha256', 'bytes'}}}} "
+                         f"as save_pretrained writes it ({e!r})") from e
+    for field, values in fields.items():
+        if not torch.isfinite(values).all():
+            raise ValueError(f"{path}: field {field!r}: expected finite numbers; got {values.tolist()}")
+    return digest
+
+
+def _load_weights(path: Path, digest: dict | None, digest_file: Path) -> dict[str, torch.Tensor]:
+    """model.safetensors, verified against its recorded digest when there is one; every float tensor finite."""
+    if digest is not None:
+        got = _file_digest(path)
+        if got["bytes"] != digest["bytes"]:
+            raise ValueError(f"{path}: {got['bytes']} bytes, but {digest_file} field {WEIGHTS_NAME!r} records "
+                             f"{digest['bytes']} (truncated or replaced after save_pretrained)")
+        if got["sha256"] != digest["sha256"]:
+            raise ValueError(f"{path}: sha256 {got['sha256'][:16]}... differs from {digest['sha256'][:16]}... "
+                             f"in {digest_file} field {WEIGHTS_NAME!r} (the weights were overwritten after "
+                             f"save_pretrained)")
+    try:
+        state = load_file(str(path))
+    except SafetensorError as e:
+        raise ValueError(f"{path}: not a readable safetensors file ({e}); truncated or overwritten?") from e
+    for name, t in state.items():
+        if t.is_floating_point() and not torch.isfinite(t).all():
+            what = "normalisation statistic" if name.startswith("normalizer.") else "weight"
+            raise ValueError(f"{path}: {what} {name!r} contains NaN or inf")
+    return state

@@ -7,7 +7,8 @@ dynamic batching. Each request's future is resolved the moment its sample exits
 actions back while the harder ones are still reasoning.
 
 History (previous action and latent, the paper's h_{t-1}) is per client: the caller passes the
-`ClientState` of its stream and the batcher updates it with each answer.
+`ClientState` of its stream and the batcher updates it with each answer. A request that fails
+(refused input, a model that produced NaN) leaves its stream's history as it was.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ import torch
 
 from avavla.policy import AVAPolicy
 from avavla.policy.inputs import check_observation
+from avavla.policy.policy import NON_FINITE, non_finite_rows
 
 HISTORY_KEYS = {"action": "observation.prev_action", "latent": "observation.prev_latent"}
 
@@ -104,10 +106,11 @@ class DynamicBatcher:
     def submit(self, obs: dict, state: ClientState) -> Future:
         """Validate one observation (numpy or torch, unbatched) and queue it; the future gives infer()'s dict.
 
-        Bad input raises ValueError here, in the caller's thread, so one client's mistake never
-        reaches the batch.
+        Bad input, values far outside the stats' range included, raises ValueError here, in the
+        caller's thread, so one client's mistake never reaches the batch.
         """
         validated = check_observation(obs, self.policy.config, batched=False)
+        self.policy.check_range(validated)
         future: Future = Future()
         with self._lock:
             if not self._running:
@@ -187,11 +190,16 @@ class DynamicBatcher:
         t_enc = time.perf_counter()
 
         def on_exit(rows: torch.Tensor, z: torch.Tensor, actions: torch.Tensor, steps: list) -> None:
-            chunks = policy.normalizer.unaction(actions.float()).cpu().numpy().astype(np.float32)
+            chunks = policy.normalizer.unaction(actions.float()).cpu()
             z = z.float().cpu()
+            bad = non_finite_rows(chunks, z).tolist()
+            chunks = chunks.numpy().astype(np.float32)
             now = time.perf_counter()
             for j, row in enumerate(rows.tolist()):
                 r = batch[row]
+                if bad[j]:  # the server answers an error frame; this stream's history stays as it was
+                    r.future.set_exception(RuntimeError(f"{NON_FINITE}; the stream's history is unchanged"))
+                    continue
                 r.state.prev_action = torch.from_numpy(chunks[j, cfg.n_action_steps - 1].copy())
                 r.state.prev_latent = z[j].clone()
                 r.state.requests += 1

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import pickle
 import random
 import time
 from dataclasses import dataclass, field
@@ -68,7 +69,10 @@ def seed_everything(seed: int) -> None:
 
 
 def rng_state() -> dict:
-    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    """Every RNG's state as tensors and plain Python values, so torch.load(weights_only=True) reads it back."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    numpy_state = (name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached))
+    state = {"python": random.getstate(), "numpy": numpy_state, "torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
@@ -76,7 +80,8 @@ def rng_state() -> dict:
 
 def set_rng_state(state: dict) -> None:
     random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    name, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
@@ -182,8 +187,18 @@ class StageRun:
         return AVAPolicy.from_pretrained(self.dir / "policy", device=self.device, **overrides)
 
     def resume(self, objects: dict) -> int:
-        """Restore optimisers / schedulers / RNG from this stage's checkpoint; the step to continue from."""
-        state = torch.load(self.dir / STATE_PT, map_location="cpu", weights_only=False)
+        """Restore optimisers / schedulers / RNG from this stage's checkpoint; the step to continue from.
+
+        weights_only=True: a trainer_state.pt planted in a shared run folder is data, not code to run.
+        """
+        path = self.dir / STATE_PT
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except pickle.UnpicklingError as e:  # torch's own message suggests weights_only=False: not repeated
+            found = next((ln.strip().split(" was not")[0] for ln in str(e).splitlines() if "Unsupported" in ln), "")
+            raise ValueError(f"{path}: refused; it holds objects other than tensors and plain values (a file "
+                             f"written by an older avavla does too: remove {self.dir} to rerun the stage). "
+                             f"{found}") from None
         for k, obj in objects.items():
             obj.load_state_dict(state["objects"][k])
         set_rng_state(state["rng"])

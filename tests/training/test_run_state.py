@@ -1,0 +1,94 @@
+"""StageRun checkpoints: trainer state round-trips through torch.load(weights_only=True), and a planted
+pickle is refused without running its code (issue 10)."""
+
+import pathlib
+import pickle
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from avavla.config import AVAConfig
+from avavla.policy import AVAPolicy
+from avavla.training.config import SupervisedConfig
+from avavla.training.run import STATE_PT, JsonlLogger, StageRun
+from avavla.training.supervised import EMA, cosine_schedule
+from avavla.utils.fake import fake_obs
+
+
+class Planted:
+    """Unpickling this writes a marker file: what a malicious trainer_state.pt would do instead."""
+
+    def __init__(self, marker: pathlib.Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return pathlib.Path.write_text, (self.marker, "code ran")
+
+
+def _stage(tmp_path) -> StageRun:
+    return StageRun("bc", tmp_path / "run", JsonlLogger(tmp_path / "run" / "log.jsonl", enabled=False),
+                    show_progress=False)
+
+
+def _trainer(seed: int) -> tuple[AVAPolicy, dict]:
+    torch.manual_seed(seed)
+    policy = AVAPolicy(AVAConfig.preset("tiny"))
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=1e-3)
+    objects = {"optimizer": optimizer, "scheduler": cosine_schedule(optimizer, SupervisedConfig(steps=10)),
+               "ema": EMA(params, 0.9)}
+    return policy, objects
+
+
+def _train_step(policy, objects) -> None:
+    loss, _ = policy(fake_obs(policy.config, 2, with_action=True))
+    loss.backward()
+    objects["optimizer"].step()
+    objects["scheduler"].step()
+    objects["optimizer"].zero_grad()
+    objects["ema"].update()
+
+
+def _draws() -> tuple:
+    return random.random(), np.random.rand(3).tolist(), np.random.randn(), torch.rand(3).tolist()
+
+
+def test_trainer_state_round_trips(tmp_path):
+    run = _stage(tmp_path)
+    policy, objects = _trainer(0)
+    _train_step(policy, objects)
+    random.seed(1), np.random.seed(1), torch.manual_seed(1)
+    np.random.randn()  # leaves numpy with a cached gaussian, part of its state
+    run.save(policy, step=1, done=False, objects=objects)
+    want = _draws()
+
+    random.seed(2), np.random.seed(2), torch.manual_seed(2)
+    _, fresh = _trainer(5)
+    assert run.resume(fresh) == 1
+    assert _draws() == want
+    saved, back = objects["optimizer"].state_dict(), fresh["optimizer"].state_dict()
+    for k in saved["state"]:
+        assert torch.equal(saved["state"][k]["exp_avg"], back["state"][k]["exp_avg"])
+    assert fresh["scheduler"].last_epoch == objects["scheduler"].last_epoch == 1
+    assert fresh["ema"].updates == 1
+    assert all(torch.equal(a, b) for a, b in zip(objects["ema"].shadow, fresh["ema"].shadow, strict=True))
+
+
+@pytest.mark.parametrize("writer", ["torch.save", "pickle.dump"])
+def test_a_planted_pickle_is_refused_without_running(tmp_path, writer):
+    run = _stage(tmp_path)
+    policy, objects = _trainer(0)
+    run.save(policy, step=1, done=False, objects=objects)
+    marker = tmp_path / "marker"
+    planted = {"step": 1, "rng": Planted(marker), "objects": {}}
+    with open(run.dir / STATE_PT, "wb") as f:
+        torch.save(planted, f) if writer == "torch.save" else pickle.dump(planted, f, protocol=2)
+    with pytest.raises(ValueError, match=r"trainer_state.pt: refused; it holds objects other than tensors"):
+        run.resume(objects)
+    assert not marker.exists()
+    # the plant is live: an unrestricted unpickler (the weights_only=False this replaced) runs it
+    with open(run.dir / STATE_PT, "rb") as f:
+        torch.load(f, weights_only=False) if writer == "torch.save" else pickle.load(f)
+    assert marker.read_text() == "code ran"
