@@ -9,13 +9,14 @@ from avavla.cli import main
 
 @pytest.mark.sim
 def test_demo_tiny_end_to_end(tmp_path, capsys):
-    argv = ["demo", "--tiny", "--tasks", "reach-v3", "--episodes-per-task", "3", "--eval-episodes", "1",
-            "--eval-max-steps", "15", "--out", str(tmp_path / "run"), "--report", str(tmp_path / "report"),
+    # --tiny's own sizes (one task, 3 demonstrations, 2 evaluation episodes of 40 steps), as a user runs it
+    argv = ["demo", "--tiny", "--out", str(tmp_path / "run"), "--report", str(tmp_path / "report"),
             "--workers", "0", "--no-progress"]
     assert main(argv) == 0
     out = capsys.readouterr().out
     assert "BC only" in out and "AVA-VLA" in out and "reproduce: avavla demo" in out
     report = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert report["config"]["tasks"] == "reach-v3" and report["config"]["eval_episodes"] == 2
     assert set(report["eval"]) == {"bc", "full"}
     assert set(report["seconds"]) == {"collect", "bc", "warmup", "ppo", "calibrate", "eval"}
     for stage in ("bc", "warmup", "ppo", "calibrate"):

@@ -32,6 +32,10 @@ TINY_SETS = {  # a smoke run for tests: every stage for a few steps
 }
 
 
+# --tiny (issue 13: it used to collect 150 episodes and evaluate 2 x 50 x 300 steps, 13 minutes)
+TINY_DEMO = {"tasks": "reach-v3", "episodes_per_task": 3, "eval_episodes": 2, "eval_max_steps": 40}
+
+
 @dataclass
 class DemoConfig:
     tasks: str = "button-press-topdown-v3,drawer-close-v3,handle-press-v3,door-open-v3,window-open-v3"  # suite or list
@@ -129,22 +133,24 @@ def write_report(report: dict, folder: Path, command: str) -> str:
 
 def cli_main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="avavla demo", description=__doc__.split("\n")[0])
-    ap.add_argument("--tasks", default=DemoConfig.tasks)
-    ap.add_argument("--episodes-per-task", type=int, default=DemoConfig.episodes_per_task)
-    ap.add_argument("--eval-episodes", type=int, default=DemoConfig.eval_episodes)
-    ap.add_argument("--eval-max-steps", type=int, default=DemoConfig.eval_max_steps)
+    ap.add_argument("--tasks", help=f"suite or task list (default {DemoConfig.tasks}; --tiny: {TINY_DEMO['tasks']})")
+    ap.add_argument("--episodes-per-task", type=int, help=f"default {DemoConfig.episodes_per_task}")
+    ap.add_argument("--eval-episodes", type=int, help=f"default {DemoConfig.eval_episodes}")
+    ap.add_argument("--eval-max-steps", type=int, help=f"default {DemoConfig.eval_max_steps}")
     ap.add_argument("--out", default=DemoConfig.out)
     ap.add_argument("--report", default=DemoConfig.report)
     ap.add_argument("--workers", type=int, default=DemoConfig.workers)
-    ap.add_argument("--tiny", action="store_true", help="a seconds-long smoke run (tiny model, a few steps)")
+    ap.add_argument("--tiny", action="store_true", help="a smoke run of every step (tiny model, one task, a few "
+                                                         "episodes and steps; ~1 min on 2 cores)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="training override")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     from avavla.training.cli import parse_sets
 
     sets = dict(TINY_SETS if args.tiny else DEMO_SETS) | parse_sets(args.set)
-    cfg = DemoConfig(tasks=args.tasks, episodes_per_task=args.episodes_per_task, eval_episodes=args.eval_episodes,
-                     eval_max_steps=args.eval_max_steps, out=args.out, report=args.report, workers=args.workers,
+    sizes = {k: getattr(args, k) for k in TINY_DEMO if getattr(args, k) is not None}
+    base = TINY_DEMO if args.tiny else {k: getattr(DemoConfig, k) for k in TINY_DEMO}
+    cfg = DemoConfig(**(base | sizes), out=args.out, report=args.report, workers=args.workers,
                      preset="tiny" if args.tiny else "small", sets=sets)
     try:
         report = run_demo(cfg, progress=not args.no_progress)
