@@ -40,7 +40,9 @@ mt10 mt50: $(STAMP)
 test: $(STAMP)
 	$(BIN)/pytest -q
 
+# openpi-client pins numpy<2; its client, runtime and image_tools run on numpy 2, so it goes in without deps
 test-slow: $(STAMP)
+	$(BIN)/pip install -q --no-deps openpi-client
 	$(BIN)/pytest -q -m slow
 
 bench: $(STAMP)

@@ -6,9 +6,15 @@ dynamic batching. Each request's future is resolved the moment its sample exits
 (`AVAModel.reason(on_exit=...)`), so a robot whose observation the gate finds easy gets its
 actions back while the harder ones are still reasoning.
 
-History (previous action and latent, the paper's h_{t-1}) is per client: the caller passes the
-`ClientState` of its stream and the batcher updates it with each answer. A request that fails
-(refused input, a model that produced NaN) leaves its stream's history as it was.
+History (previous action and latent, the paper's h_{t-1}, for configs whose `history` asks for
+it) is per client: the caller passes the `ClientState` of its stream and the batcher updates it
+with each answer, or passes None for a stateless request, which reasons from the history it
+carries itself (`observation.prev_action` / `observation.prev_latent`), else from zeros (an
+episode's first step), and leaves nothing behind. A request that fails (refused input, a model
+that produced NaN) leaves its stream's history as it was.
+
+Memory stays bounded whatever clients send: instructions longer than `max_task_chars` are
+refused, and the encoder's instruction cache is emptied once it holds `max_cached_tasks`.
 """
 
 from __future__ import annotations
@@ -45,23 +51,28 @@ class ClientState:
 @dataclass
 class _Request:
     obs: dict  # validated, batch of 1
-    state: ClientState
+    state: ClientState | None  # None: stateless, nothing is carried
     future: Future
     arrived: float = field(default_factory=time.perf_counter)
 
 
 class DynamicBatcher:
-    def __init__(self, policy: AVAPolicy, max_batch: int = 32, max_wait_ms: float = 2.0):
-        if max_batch < 1:
-            raise ValueError(f"max_batch={max_batch} must be >= 1")
+    def __init__(self, policy: AVAPolicy, max_batch: int = 32, max_wait_ms: float = 2.0, max_task_chars: int = 1000,
+                 max_cached_tasks: int = 1024):
+        for name, value in (("max_batch", max_batch), ("max_task_chars", max_task_chars),
+                            ("max_cached_tasks", max_cached_tasks)):
+            if value < 1:
+                raise ValueError(f"{name}={value} must be >= 1")
         if max_wait_ms < 0:
             raise ValueError(f"max_wait_ms={max_wait_ms} must be >= 0")
         self.policy, self.max_batch, self.max_wait = policy.eval(), max_batch, max_wait_ms / 1e3
+        self.max_task_chars, self.max_cached_tasks = max_task_chars, max_cached_tasks
         self._queue: queue.Queue[_Request | None] = queue.Queue()
         self._thread: threading.Thread | None = None
         self._running = False
         self._lock = threading.Lock()  # submit's check-and-enqueue against stop
         self.batches = 0  # batches run, for diagnostics
+        self.requests_run = 0  # requests in those batches
         self.batch_sizes: deque[int] = deque(maxlen=10_000)  # the most recent batches
 
     # ------------------------------------------------------------------ lifecycle
@@ -103,14 +114,18 @@ class DynamicBatcher:
         self.stop()
 
     # ------------------------------------------------------------------ requests
-    def submit(self, obs: dict, state: ClientState) -> Future:
+    def submit(self, obs: dict, state: ClientState | None) -> Future:
         """Validate one observation (numpy or torch, unbatched) and queue it; the future gives infer()'s dict.
 
-        Bad input, values far outside the stats' range included, raises ValueError here, in the
+        state None is a stateless request (see the module docstring). Bad input, values far outside
+        the stats' range and over-long instructions included, raises ValueError here, in the
         caller's thread, so one client's mistake never reaches the batch.
         """
         validated = check_observation(obs, self.policy.config, batched=False)
         self.policy.check_range(validated)
+        if len(task := validated["tasks"][0]) > self.max_task_chars:
+            raise ValueError(f"'task' has {len(task)} characters; the server accepts instructions of at most "
+                             f"{self.max_task_chars} (max_task_chars)")
         future: Future = Future()
         with self._lock:
             if not self._running:
@@ -173,17 +188,32 @@ class DynamicBatcher:
             dim = cfg.action_dim if part == "action" else cfg.latent_dim
             rows = []
             for r in batch:
-                carried = r.state.prev_action if part == "action" else r.state.prev_latent
+                state = r.state or ClientState()  # a stateless request carries nothing
+                carried = state.prev_action if part == "action" else state.prev_latent
                 given = r.obs.get(key)  # a client may send its own history (it executed another number)
                 rows.append(given[0] if given is not None else carried if carried is not None else torch.zeros(dim))
             obs[key] = torch.stack(rows)
         return obs
 
+    def _bound_text_cache(self, incoming: int) -> None:
+        """Empty the encoder's instruction cache before it would pass max_cached_tasks.
+
+        The cache (model/encoder.py) keeps every distinct instruction's tokens forever: a client
+        sending a new string each request would grow it without end. Emptying it costs one text
+        encoding per instruction on its next use; called from the thread that runs the model, so
+        no batch is encoding while it empties.
+        """
+        cache = getattr(self.policy.model.encoder, "_text_cache", None)
+        if cache is not None and len(cache) + incoming > self.max_cached_tasks:
+            cache.clear()
+
     @torch.inference_mode()
     def _run(self, batch: list[_Request]) -> None:
         policy, cfg = self.policy, self.policy.config
         self.batches += 1
+        self.requests_run += len(batch)
         self.batch_sizes.append(len(batch))
+        self._bound_text_cache(len({r.obs["tasks"][0] for r in batch}))
         t0 = time.perf_counter()
         with policy._autocast():
             ctx = policy.encode(self._stack(batch), carried=False)
@@ -200,9 +230,10 @@ class DynamicBatcher:
                 if bad[j]:  # the server answers an error frame; this stream's history stays as it was
                     r.future.set_exception(RuntimeError(f"{NON_FINITE}; the stream's history is unchanged"))
                     continue
-                r.state.prev_action = torch.from_numpy(chunks[j, cfg.n_action_steps - 1].copy())
-                r.state.prev_latent = z[j].clone()
-                r.state.requests += 1
+                if r.state is not None:
+                    r.state.prev_action = torch.from_numpy(chunks[j, cfg.n_action_steps - 1].copy())
+                    r.state.prev_latent = z[j].clone()
+                    r.state.requests += 1
                 r.future.set_result({
                     "actions": chunks[j], "reasoning_steps": np.int64(steps[j]),
                     "server_timing": {"queue_ms": 1e3 * (t0 - r.arrived), "encode_ms": 1e3 * (t_enc - t0),
