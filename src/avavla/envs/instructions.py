@@ -6,6 +6,8 @@ rewritten as imperatives a person would say to the robot.
 
 from __future__ import annotations
 
+import functools
+
 from avavla.envs.suites import canonical_task
 
 INSTRUCTIONS: dict[str, str] = {
@@ -71,15 +73,12 @@ def instruction_for(task: str, override: str | None = None) -> str:
     return INSTRUCTIONS[canonical_task(task)]
 
 
+@functools.cache
 def _task_of_wording() -> dict[str, str]:
+    """Every wording -> its task, built once."""
     from avavla.envs.wordings import WORDINGS
 
-    if not _TASK_OF:
-        _TASK_OF.update({w: task for task, ws in WORDINGS.items() for w in ws})
-    return _TASK_OF
-
-
-_TASK_OF: dict[str, str] = {}
+    return {w: task for task, ws in WORDINGS.items() for w in ws}
 
 
 def training_wordings(instruction: str) -> tuple[str, ...]:

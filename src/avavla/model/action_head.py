@@ -26,6 +26,11 @@ class ActionOutput:
     log_std: torch.Tensor | None = None  # (A,) gaussian head
     logits: torch.Tensor | None = None  # (B, H, A, n_bins) bins head
 
+    def float(self) -> ActionOutput:
+        """A float32 copy (log-probabilities under bf16 autocast)."""
+        cast = lambda t: None if t is None else t.float()  # noqa: E731
+        return ActionOutput(cast(self.mean), cast(self.log_std), cast(self.logits))
+
 
 class ActionHead(nn.Module):
     def __init__(self, cfg: AVAConfig):
@@ -78,13 +83,20 @@ class ActionHead(nn.Module):
 
     def log_prob(self, out: ActionOutput, action: torch.Tensor) -> torch.Tensor:
         """log pi(a) summed over the chunk: (B, H, A) -> (B,)."""
+        return self.step_log_prob(out, action).sum(-1)
+
+    def step_log_prob(self, out: ActionOutput, action: torch.Tensor) -> torch.Tensor:
+        """log pi of each action of the chunk, summed over action dims: (B, H', A) -> (B, H'); action may be
+        the chunk's first H' <= H steps (PPO scores only the actions the env executed)."""
         self._require_stochastic()
+        n = action.shape[1]
         if self.kind == "bins":
-            n_bins = out.logits.shape[-1]
+            logits = out.logits[:, :n]
+            n_bins = logits.shape[-1]
             bins = ((action.clamp(-1, 1) + 1) / 2 * (n_bins - 1)).round().long()
-            return out.logits.log_softmax(-1).gather(-1, bins[..., None]).squeeze(-1).flatten(1).sum(-1)
-        log_std = out.log_std.expand_as(out.mean)
-        return gaussian_log_prob(action.flatten(1), out.mean.flatten(1), log_std.flatten(1))
+            return logits.log_softmax(-1).gather(-1, bins[..., None]).squeeze(-1).sum(-1)
+        mean = out.mean[:, :n]
+        return gaussian_log_prob(action, mean, out.log_std.expand_as(mean))
 
     def entropy(self, out: ActionOutput) -> torch.Tensor:
         self._require_stochastic()

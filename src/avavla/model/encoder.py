@@ -3,9 +3,10 @@
 Computed once per control step. Where things are must survive it (DESIGN.md section 1, issue 8):
 vision tokens carry a learned embedding of their camera and grid position, and the summary
 `pooled` that init, the action head and the critic read is a linear map of the tokens in their
-order ("flatten"), not a mean that any permutation of the image leaves unchanged ("mean"). The instruction's tokens are cached per string in eval mode:
-an instruction does not change within an episode, so a control step pays only for the images,
-the state MLP and the history projection.
+order ("flatten"), not a mean that any permutation of the image leaves unchanged ("mean").
+The instruction's tokens are cached per string in eval mode: an instruction does not change
+within an episode, so a control step pays only for the images, the state MLP and the history
+projection.
 """
 
 from __future__ import annotations

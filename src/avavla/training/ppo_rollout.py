@@ -17,7 +17,6 @@ import numpy as np
 import torch
 
 from avavla.envs import EVAL_SEED_OFFSET
-from avavla.model.action_head import ActionOutput
 from avavla.model.ava import AVAModel, ReasoningContext
 from avavla.model.reasoning_policy import gaussian_entropy, gaussian_log_prob
 from avavla.policy import AVAPolicy
@@ -54,20 +53,6 @@ class Decisions:
         return torch.cat([self.u_log_prob, steps.sum(1, keepdim=True)], 1)
 
 
-def action_step_log_probs(head, out: ActionOutput, action: torch.Tensor, n_exec: int) -> torch.Tensor:
-    """(B, n_exec) log pi_psi of each of the chunk's first n_exec actions (summed over action dims)."""
-    head._require_stochastic()
-    mean = out.mean[:, :n_exec].float()
-    a = action[:, :n_exec].float()
-    if head.kind == "bins":
-        n_bins = out.logits.shape[-1]
-        bins = ((a.clamp(-1, 1) + 1) / 2 * (n_bins - 1)).round().long()
-        logp = out.logits[:, :n_exec].float().log_softmax(-1).gather(-1, bins[..., None]).squeeze(-1)  # (B, E, A)
-        return logp.sum(-1)
-    log_std = out.log_std.float().expand_as(mean)
-    return gaussian_log_prob(a, mean, log_std)  # sums the last dim: (B, E)
-
-
 def unroll_decisions(model: AVAModel, ctx: ReasoningContext, n_steps: int, n_exec: int,
                      u: torch.Tensor | None = None, action: torch.Tensor | None = None,
                      action_mode: str = "sample") -> Decisions:
@@ -94,7 +79,7 @@ def unroll_decisions(model: AVAModel, ctx: ReasoningContext, n_steps: int, n_exe
     if action_mode == "mean":
         action_lp = torch.zeros(action.shape[0], n_exec, device=action.device)
     else:
-        action_lp = action_step_log_probs(head, out, action, n_exec)
+        action_lp = head.step_log_prob(out.float(), action[:, :n_exec].float())  # (B, E), float32 as for u
     return Decisions(u=torch.stack([s.u for s in steps], 1), action=action,
                      u_log_prob=torch.stack([gaussian_log_prob(*g) for g in gauss], 1),  # (B, K)
                      action_log_prob=action_lp,  # (B, E)

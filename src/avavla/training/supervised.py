@@ -96,12 +96,13 @@ def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, trai
     params = [p for p in params if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = cosine_schedule(optimizer, cfg)
-    before = validation_loss(policy, val_ds, cfg) if run.stage == "warmup" and start_is_fresh(run) else {}
+    status = run.status()
+    resuming = bool(status) and not status["done"]
+    before = validation_loss(policy, val_ds, cfg) if run.stage == "warmup" and not resuming else {}
     model = run.wrap(policy.train())  # DDP broadcasts rank 0's weights: the EMA starts from those
     ema = EMA(params, cfg.ema_decay)
     objects = {"optimizer": optimizer, "scheduler": scheduler, "ema": ema}
-    status = run.status()
-    start = run.resume(objects) if status and not status["done"] else 0
+    start = run.resume(objects) if resuming else 0
     data = batches(train_ds, cfg.batch_size, run, start_step=start, num_workers=num_workers)
     logs: dict = {}
     with run.progress(cfg.steps, initial=start) as bar:
@@ -131,11 +132,6 @@ def run_supervised(policy: AVAPolicy, cfg: SupervisedConfig, run: StageRun, trai
     frozen_pretrained(policy)
     run.save(policy, cfg.steps, done=True, objects=objects, metrics=logs)
     return logs
-
-
-def start_is_fresh(run: StageRun) -> bool:
-    status = run.status()
-    return not status or status["done"]
 
 
 WARMUP_TOLERANCE = 0.10  # held-out action error may rise this much (relative) in Stage 2
