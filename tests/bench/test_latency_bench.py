@@ -1,6 +1,7 @@
 """Smoke run of `avavla bench latency` with a tiny budget: every figure present under stable keys."""
 
 import json
+import math
 
 from avavla.cli import main
 
@@ -20,7 +21,9 @@ def test_bench_latency_cli_writes_every_figure(tmp_path, capsys):
     assert set(res["batch32"]["rows"]) == {"dynamic_e2e", "synchronous_e2e", "dynamic_reasoning",
                                            "synchronous_reasoning"}
     assert set(res["ratios"]) >= {"adaptive_over_direct", "iteration_over_encoder", "dynamic_reduction"}
-    assert res["batch1"]["iteration_ms_modules"] > 0 and "fused_inference=False" in text
+    # the figure is reported; its sign is a timing (a difference of medians over n=4 calls), which a
+    # loaded CI machine can flip: performance targets belong in the benchmark, not in this test
+    assert math.isfinite(res["batch1"]["iteration_ms_modules"]) and "fused_inference=False" in text
     assert len(res["batch32"]["exit_depths"]) == 32
     assert set(res["meets_target"]) == {"adaptive_over_direct", "iteration_over_encoder", "dynamic_reduction"}
 
