@@ -18,6 +18,7 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("train",): "avavla.training.cli",
     ("collect",): "avavla.data.collect",
     ("eval",): "avavla.evaluation.cli",
+    ("compare",): "avavla.evaluation.compare",
     ("serve",): "avavla.serving.server",
     ("bench", "latency"): "avavla.bench.latency",
     ("bench", "envs"): "avavla.bench.envs",

@@ -1,0 +1,144 @@
+"""`avavla compare`: success rates of several evaluations side by side, with 95% intervals.
+
+Each row is one policy: `LABEL=DIR[,DIR...]`, one `avavla eval --out DIR` folder per training
+seed (or per evaluation seed). A row's rate pools its episodes (Wilson interval); with two or
+more folders the per-folder rates also give a t-interval over seeds, the spread a reader should
+trust when training seeds differ. Every row after the first is compared with the first on the
+same episodes: folder i of a row is paired with folder i of the baseline, episode by episode
+(same task, same episode seed), and the difference gets a paired bootstrap interval over those
+episode pairs. Rows whose episodes do not match the baseline's are refused rather than compared
+unpaired.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+Z95 = 1.959964
+# two-sided 95% Student t quantiles by degrees of freedom (for intervals over a few seeds)
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+
+
+@dataclass
+class Run:
+    """One eval_info.json as episodes keyed by (task, episode seed) -> success (0/1)."""
+
+    path: Path
+    episodes: dict[tuple[str, int], int]
+
+    @property
+    def rate(self) -> float:
+        return 100.0 * float(np.mean(list(self.episodes.values())))
+
+
+def load_run(folder: str | Path) -> Run:
+    path = Path(folder) / "eval_info.json"
+    if not path.is_file():
+        raise ValueError(f"{folder}: no eval_info.json (expected the --out folder of `avavla eval`)")
+    try:
+        info = json.loads(path.read_text())
+        episodes = {(task, int(s)): int(bool(ok)) for task, res in info["per_task"].items()
+                    for s, ok in zip(res["seeds"], res["successes"], strict=True)}
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: not an eval_info.json written by `avavla eval` ({exc})") from None
+    if not episodes:
+        raise ValueError(f"{path}: holds no episodes")
+    return Run(path, episodes)
+
+
+def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """95% Wilson score interval of a rate, in percent."""
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100 * (centre - half), 100 * (centre + half)
+
+
+def t_interval(values: list[float]) -> tuple[float, float] | None:
+    """95% t-interval of a mean over seeds; None for fewer than 2 values."""
+    if len(values) < 2:
+        return None
+    m, s = float(np.mean(values)), float(np.std(values, ddof=1))
+    half = T95.get(len(values) - 1, Z95) * s / math.sqrt(len(values))
+    return m - half, m + half
+
+
+def paired_diff(a: np.ndarray, b: np.ndarray, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of b - a in points with a 95% bootstrap interval over episode pairs."""
+    d = (b - a).astype(np.float64)
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return 100 * float(d.mean()), 100 * float(lo), 100 * float(hi)
+
+
+def paired_arrays(base: list[Run], row: list[Run]) -> tuple[np.ndarray, np.ndarray]:
+    if len(base) != len(row):
+        raise ValueError(f"cannot pair {len(row)} folders with the baseline's {len(base)}: give one per seed, in the same order")
+    a, b = [], []
+    for ra, rb in zip(base, row):
+        if ra.episodes.keys() != rb.episodes.keys():
+            raise ValueError(f"{rb.path} and {ra.path} hold different episodes (tasks or seeds differ): "
+                             "evaluate both with the same --suite, --episodes-per-task and --seed")
+        keys = sorted(ra.episodes)
+        a += [ra.episodes[k] for k in keys]
+        b += [rb.episodes[k] for k in keys]
+    return np.asarray(a), np.asarray(b)
+
+
+def parse_row(spec: str) -> tuple[str, list[Run]]:
+    label, sep, dirs = spec.partition("=")
+    if not sep or not label or not dirs:
+        raise ValueError(f"row {spec!r}: expected LABEL=DIR[,DIR...]")
+    return label, [load_run(d) for d in dirs.split(",") if d]
+
+
+def table(rows: list[tuple[str, list[Run]]]) -> str:
+    tasks = sorted({t for _, runs in rows for r in runs for t, _ in r.episodes})
+    head = ["policy", "episodes", "success (95% Wilson)", "over seeds (95% t)", f"vs {rows[0][0]} (paired 95%)"]
+    lines = ["| " + " | ".join(head + tasks) + " |", "|" + " --- |" * (len(head) + len(tasks))]
+    for i, (label, runs) in enumerate(rows):
+        ok = [v for r in runs for v in r.episodes.values()]
+        lo, hi = wilson(sum(ok), len(ok))
+        ti = t_interval([r.rate for r in runs])
+        seeds = f"{np.mean([r.rate for r in runs]):.1f} ({ti[0]:.1f} to {ti[1]:.1f})" if ti else "-"
+        diff = "-"
+        if i:
+            d, dlo, dhi = paired_diff(*paired_arrays(rows[0][1], runs))
+            diff = f"{d:+.1f} ({dlo:+.1f} to {dhi:+.1f})"
+        per_task = [f"{100 * np.mean([v for r in runs for (t, _), v in r.episodes.items() if t == task]):.0f}"
+                    if any(t == task for r in runs for t, _ in r.episodes) else "-" for task in tasks]
+        lines.append(f"| {label} | {len(ok)} | {100 * np.mean(ok):.1f} ({lo:.1f}-{hi:.1f}) | {seeds} | {diff} | "
+                     + " | ".join(per_task) + " |")
+    return "\n".join(lines)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="avavla compare", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("rows", nargs="+", metavar="LABEL=DIR[,DIR...]", help="the first row is the baseline")
+    p.add_argument("--out", help="also write the markdown table to this file")
+    return p
+
+
+def cli_main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        rows = [parse_row(spec) for spec in args.rows]
+        text = table(rows)
+    except ValueError as exc:
+        print(f"avavla compare: {exc}", file=sys.stderr)
+        return 2
+    print(text)
+    print(f"\nreproduce: avavla compare {' '.join(shlex.quote(a) for a in argv)}")
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+    return 0

@@ -1,0 +1,59 @@
+import json
+
+import pytest
+
+from avavla.evaluation.compare import cli_main, paired_diff, t_interval, wilson
+
+
+def write_eval(folder, per_task):
+    """per_task: {task: [0/1, ...]} with episode seeds 10000.."""
+    folder.mkdir(parents=True)
+    info = {"per_task": {t: {"successes": ok, "seeds": list(range(10_000, 10_000 + len(ok)))}
+                         for t, ok in per_task.items()}}
+    (folder / "eval_info.json").write_text(json.dumps(info))
+    return str(folder)
+
+
+def test_wilson_matches_known_values():
+    lo, hi = wilson(85, 100)
+    assert lo == pytest.approx(76.7, abs=0.1) and hi == pytest.approx(90.7, abs=0.1)
+    lo, hi = wilson(0, 10)
+    assert lo == pytest.approx(0.0, abs=1e-9) and 25 < hi < 35
+
+
+def test_t_interval_needs_two_seeds_and_widens_with_spread():
+    assert t_interval([80.0]) is None
+    narrow, wide = t_interval([80.0, 82.0, 81.0]), t_interval([60.0, 100.0, 80.0])
+    assert narrow[0] < 81 < narrow[1]
+    assert wide[1] - wide[0] > 10 * (narrow[1] - narrow[0])
+
+
+def test_paired_diff_of_identical_runs_is_zero_and_detects_a_gain():
+    import numpy as np
+
+    a = np.array([0, 1] * 50)
+    assert paired_diff(a, a) == (0.0, 0.0, 0.0)
+    d, lo, hi = paired_diff(a, np.ones(100, int))
+    assert d == 50.0 and 35 < lo < 50 < hi < 65
+
+
+def test_cli_prints_pooled_rates_and_paired_difference(tmp_path, capsys):
+    a = write_eval(tmp_path / "a", {"reach-v3": [0] * 10, "push-v3": [1] * 10})
+    b = write_eval(tmp_path / "b", {"reach-v3": [1] * 10, "push-v3": [1] * 10})
+    assert cli_main([f"bc={a}", f"ppo={b}", "--out", str(tmp_path / "t.md")]) == 0
+    out = capsys.readouterr().out
+    assert "| bc | 20 | 50.0" in out and "| ppo | 20 | 100.0" in out
+    assert "+50.0" in out and "reproduce: avavla compare" in out
+    assert (tmp_path / "t.md").read_text().startswith("| policy")
+
+
+def test_cli_refuses_unpaired_rows(tmp_path, capsys):
+    a = write_eval(tmp_path / "a", {"reach-v3": [0] * 10})
+    b = write_eval(tmp_path / "b", {"reach-v3": [1] * 5})
+    assert cli_main([f"bc={a}", f"ppo={b}"]) == 2
+    assert "different episodes" in capsys.readouterr().err
+
+
+def test_cli_names_a_folder_without_results(tmp_path, capsys):
+    assert cli_main([f"bc={tmp_path}"]) == 2
+    assert "no eval_info.json" in capsys.readouterr().err
