@@ -30,3 +30,11 @@ def test_env_follows_checkpoint_unless_flags_say_otherwise():
     assert env_overrides(object(), build_parser().parse_args(["--policy", "x", "--out", "y"])) == {
         "image_size": 64, "cameras": ("corner2",)}
     assert type(load_policy("expert")).__name__ == "ExpertPolicy"
+
+
+def test_eval_cli_bad_policy_is_one_line_error(tmp_path):
+    from avavla.evaluation.cli import cli_main
+
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["--policy", str(tmp_path / "missing"), "--out", str(tmp_path / "out")])
+    assert str(exc.value).startswith("avavla eval: ") and "config.json" in str(exc.value)

@@ -282,3 +282,10 @@ def test_stateless_requests_leave_no_history_in_the_batcher(hpolicy):
 def test_the_client_still_imports_neither_torch_nor_the_model():
     code = "import sys, avavla.serving.client; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], timeout=60).returncode == 0
+
+
+def test_cli_bad_policy_is_one_line_error(tmp_path):
+    from avavla.serving.server import cli_main
+
+    with pytest.raises(SystemExit, match=r"^avavla serve: .*missing config.json"):
+        cli_main(["--policy", str(tmp_path / "missing")])

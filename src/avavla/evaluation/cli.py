@@ -60,7 +60,10 @@ def cli_main(argv: list[str]) -> int:
     from avavla.envs.perturbations import PerturbationSpec
     from avavla.evaluation.evaluate import evaluate
 
-    policy = load_policy(args.policy)
+    try:
+        policy = load_policy(args.policy)
+    except (ValueError, OSError) as exc:  # a refused checkpoint is a one-line error, as in `avavla train`
+        raise SystemExit(f"avavla eval: {exc}") from None
     if args.fixed_depth is not None or args.tau is not None:
         if not hasattr(policy, "set_exit"):
             raise SystemExit(f"--fixed-depth/--tau need an AVA checkpoint, not --policy {args.policy}")

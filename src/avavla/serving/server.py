@@ -277,7 +277,10 @@ def cli_main(argv: list[str]) -> int:
     logging.getLogger("avavla").setLevel(args.log_level)
     overrides = {"device": args.device} if args.device else {}
     if args.policy:
-        policy = AVAPolicy.from_pretrained(args.policy, **overrides)
+        try:
+            policy = AVAPolicy.from_pretrained(args.policy, **overrides)
+        except (ValueError, OSError) as exc:  # a refused checkpoint is a one-line error, not a traceback
+            raise SystemExit(f"avavla serve: {exc}") from None
     else:
         from avavla.config import AVAConfig
 
