@@ -22,7 +22,7 @@ $(STAMP): pyproject.toml | sysdeps
 	test -d $(VENV) || $(PY) -m venv $(VENV)
 	# torch first: 2.13.0 is a CPU wheel; an unpinned torch would pull a multi-GB CUDA build
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e ".[sim,hf,serve,dev]"
+	$(BIN)/pip install -q -e ".[sim,hf,serve,plot,dev]"
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -19,6 +19,7 @@ COMMANDS: dict[tuple[str, ...], str] = {
     ("collect",): "avavla.data.collect",
     ("eval",): "avavla.evaluation.cli",
     ("compare",): "avavla.evaluation.compare",
+    ("plot",): "avavla.evaluation.plot",
     ("serve",): "avavla.serving.server",
     ("bench", "latency"): "avavla.bench.latency",
     ("bench", "envs"): "avavla.bench.envs",

@@ -1,0 +1,163 @@
+"""`avavla plot RUN_DIR`: PNG plots of a training run beside its log.
+
+Writes into RUN_DIR/plots/:
+- `curves_<stage>.png`: every numeric metric of `log.jsonl` against the stage's step (PPO: against
+  env steps, so success and reasoning iterations read as a function of experience);
+- `calibration.png` (when Stage 4 ran): certified risk and mean reasoning iterations against the
+  exit threshold tau, from `calibrate/calibration.json`, with the chosen tau marked.
+`--evals LABEL=DIR ...` adds `success.png`: success per task of several `avavla eval` folders.
+Needs matplotlib (`pip install 'avavla[plot]'`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+# metrics whose panels come first when a stage logs them (the rest follow in log order)
+FIRST = ("charts/success_rate", "charts/mean_reasoning_iterations", "loss", "val/loss", "losses/policy_loss")
+
+
+def _pyplot():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")  # files only: no display on a server or in CI
+        import matplotlib.pyplot as plt
+    except ModuleNotFoundError:
+        raise SystemExit("avavla plot needs matplotlib: pip install 'avavla[plot]'") from None
+    return plt
+
+
+def read_log(path: Path) -> dict[str, list[dict]]:
+    """log.jsonl rows grouped by stage; a line cut by a kill is skipped, a later row for a step replaces an earlier one."""
+    stages: dict[str, dict[int, dict]] = defaultdict(dict)
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and "stage" in row and "step" in row:
+            stages[row["stage"]][int(row["step"])] = row
+    return {stage: [rows[s] for s in sorted(rows)] for stage, rows in stages.items()}
+
+
+def numeric_series(rows: list[dict], x_key: str) -> dict[str, tuple[list[float], list[float]]]:
+    series: dict[str, tuple[list, list]] = {}
+    for row in rows:
+        x = row.get(x_key, row["step"])
+        for k, v in row.items():
+            if k in ("stage", "step", "time", x_key) or isinstance(v, bool) or not isinstance(v, (int, float)):
+                continue
+            if math.isfinite(v):
+                xs, ys = series.setdefault(k, ([], []))
+                xs.append(x), ys.append(v)
+    order = [k for k in FIRST if k in series] + [k for k in series if k not in FIRST]
+    return {k: series[k] for k in order}
+
+
+def plot_curves(plt, stage: str, rows: list[dict], out: Path) -> Path:
+    x_key = "charts/env_steps" if any("charts/env_steps" in r for r in rows) else "step"
+    series = numeric_series(rows, x_key)
+    cols = min(4, max(1, len(series)))
+    nrows = max(1, math.ceil(len(series) / cols))
+    fig, axes = plt.subplots(nrows, cols, figsize=(3.6 * cols, 2.6 * nrows), squeeze=False)
+    for ax, (name, (xs, ys)) in zip(axes.flat, series.items()):
+        ax.plot(xs, ys, marker="." if len(xs) < 50 else None)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("env steps" if x_key != "step" else "step", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(series):]:
+        ax.axis("off")
+    fig.suptitle(f"{stage} ({out.parent.parent.name})")
+    fig.tight_layout()
+    path = out / f"curves_{stage}.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_calibration(plt, result: dict, out: Path) -> Path:
+    rows = sorted(result["sweep"], key=lambda r: r["tau"])
+    taus = [r["tau"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.plot(taus, [r["risk"] for r in rows], label="risk (deviation > epsilon)", color="tab:red")
+    ax.set_xlabel("exit threshold tau")
+    ax.set_ylabel("risk on held-out frames")
+    ax2 = ax.twinx()
+    ax2.plot(taus, [r["mean_steps"] for r in rows], label="mean reasoning iterations", color="tab:blue")
+    ax2.set_ylabel("mean reasoning iterations")
+    if result.get("tau") is not None:
+        ax.axvline(result["tau"], color="gray", ls="--", lw=1)
+        ax.set_title(f"chosen tau = {result['tau']:.4g} ({result.get('tau_source', '')})", fontsize=9)
+    fig.legend(loc="upper center", fontsize=8, ncol=2)
+    fig.tight_layout()
+    path = out / "calibration.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_success(plt, evals: list[tuple[str, dict]], out: Path) -> Path:
+    tasks = sorted({t for _, info in evals for t in info["per_task"]})
+    width = 0.8 / len(evals)
+    fig, ax = plt.subplots(figsize=(max(6, 0.7 * len(tasks) * len(evals)), 3.8))
+    for i, (label, info) in enumerate(evals):
+        ys = [info["per_task"].get(t, {}).get("pc_success", float("nan")) for t in tasks]
+        ax.bar([j + i * width for j in range(len(tasks))], ys, width, label=label)
+    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(tasks))], [t.removesuffix("-v3") for t in tasks],
+                  rotation=45, ha="right", fontsize=8)
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "success.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_run(run_dir: str | Path, evals: list[tuple[str, dict]] | None = None) -> list[Path]:
+    run_dir = Path(run_dir)
+    log = run_dir / "log.jsonl"
+    calibration = run_dir / "calibrate" / "calibration.json"
+    if not log.is_file() and not evals:
+        raise ValueError(f"{run_dir}: no log.jsonl (expected the --out folder of `avavla train`)")
+    plt = _pyplot()
+    out = run_dir / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [plot_curves(plt, stage, rows, out) for stage, rows in read_log(log).items()] if log.is_file() else []
+    if calibration.is_file():
+        paths.append(plot_calibration(plt, json.loads(calibration.read_text()), out))
+    if evals:
+        paths.append(plot_success(plt, evals, out))
+    return paths
+
+
+def _read_eval(spec: str) -> tuple[str, dict]:
+    label, sep, folder = spec.partition("=")
+    path = Path(folder) / "eval_info.json"
+    if not sep or not path.is_file():
+        raise ValueError(f"--evals {spec!r}: expected LABEL=DIR with DIR/eval_info.json")
+    return label, json.loads(path.read_text())
+
+
+def cli_main(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="avavla plot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("run_dir", help="an `avavla train --out` folder (plots go to RUN_DIR/plots)")
+    p.add_argument("--evals", nargs="*", default=[], metavar="LABEL=DIR", help="eval folders to plot per task")
+    args = p.parse_args(argv)
+    try:
+        paths = plot_run(args.run_dir, [_read_eval(s) for s in args.evals])
+    except ValueError as exc:
+        print(f"avavla plot: {exc}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(f"wrote {path}")
+    print(f"reproduce: avavla plot {shlex.join(argv)}", file=sys.stderr)
+    return 0
