@@ -60,3 +60,14 @@ def test_missing_video_is_named(synthetic_root, tmp_path):
     (tmp_path / f"video/videos/{KEY}/chunk-000/file-000.mp4").unlink()
     with pytest.raises(ValueError, match="file-000.mp4: missing file"):
         DemoDataset(tmp_path / "video")
+
+
+def test_damaged_video_is_named(synthetic_root, tmp_path):
+    from avavla.data.video import decode_video_file
+
+    _to_video_dataset(synthetic_root, tmp_path / "video")
+    video = tmp_path / f"video/videos/{KEY}/chunk-000/file-000.mp4"
+    video.write_bytes(b"\x00" * 64)
+    decode_video_file.cache_clear()
+    with pytest.raises(ValueError, match=r"file-000.mp4: field 'file'.*expected a readable video"):
+        DemoDataset(tmp_path / "video")

@@ -1,9 +1,13 @@
 """StageRun checkpoints: trainer state round-trips through torch.load(weights_only=True), and a planted
 pickle is refused without running its code (issue 10)."""
 
+import json
+import os
 import pathlib
 import pickle
 import random
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -92,3 +96,39 @@ def test_a_planted_pickle_is_refused_without_running(tmp_path, writer):
     with open(run.dir / STATE_PT, "rb") as f:
         torch.load(f, weights_only=False) if writer == "torch.save" else pickle.load(f)
     assert marker.read_text() == "code ran"
+
+
+def test_checkpoint_follows_the_umask_and_stale_temporaries_go(tmp_path):
+    run = _stage(tmp_path)
+    policy, objects = _trainer(0)
+    saved = os.umask(0o027)
+    try:
+        run.save(policy, step=1, done=False, objects=objects)
+    finally:
+        os.umask(saved)
+    for path in (run.dir, run.dir / "policy"):
+        assert path.stat().st_mode & 0o777 == 0o750
+    for path in [*run.dir.iterdir(), *(run.dir / "policy").iterdir()]:
+        if path.is_file():
+            assert path.stat().st_mode & 0o777 == 0o640, path
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    for name in (f".bc.tmp-{proc.pid}-abcdefgh", f".bc.old-{proc.pid}", ".bc.tmp-abcdefgh"):  # a killed run's
+        (run.root / name / "policy").mkdir(parents=True)
+    (run.root / "bc[1]").mkdir()
+    assert run.status()["step"] == 1
+    assert sorted(os.listdir(run.root)) == ["bc", "bc[1]"]
+
+
+def test_rewind_drops_a_killed_runs_lines_past_the_checkpoint(tmp_path):
+    logger = JsonlLogger(tmp_path / "log.jsonl", enabled=True)
+    for stage, step in [("bc", 10), ("warmup", 5), ("warmup", 10), ("warmup", 15), ("warmup", 20)]:
+        logger.log(stage, step, {"loss": 1.0})
+    with (tmp_path / "log.jsonl").open("a") as f:
+        f.write('{"stage": "warmup", "step": 2')  # torn by the kill
+    assert logger.rewind("warmup", 10) == 3
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [(r["stage"], r["step"]) for r in rows] == [("bc", 10), ("warmup", 5), ("warmup", 10)]
+    assert logger.rewind("warmup", 10) == 0
+    assert logger.rewind("warmup", None) == 2  # a stage started afresh keeps none of its old lines
+    assert JsonlLogger(tmp_path / "log.jsonl", enabled=False).rewind("bc", None) == 0  # ranks other than 0

@@ -69,6 +69,14 @@ def _writable(x: np.ndarray) -> np.ndarray:
     return x if x.flags.writeable else x.copy()
 
 
+class BadFrame(ValueError):
+    """An image cell that does not decode; `row` is its position in the column, for the caller to name."""
+
+    def __init__(self, row: int, problem: str):
+        super().__init__(f"row {row}: {problem}")
+        self.row, self.problem = row, problem
+
+
 def decode_images(col: pa.Array) -> np.ndarray:
     """A column of PNG structs (or raw bytes) into one (T, H, W, 3) uint8 array.
 
@@ -78,4 +86,17 @@ def decode_images(col: pa.Array) -> np.ndarray:
     data = col.field("bytes").to_pylist() if pa.types.is_struct(col.type) else col.to_pylist()
     if not data:
         return np.zeros((0, 0, 0, 3), np.uint8)
-    return np.stack([decode_png(b) for b in data])
+    frames = []
+    for row, png in enumerate(data):
+        try:
+            frames.append(decode_png(png))
+        except Exception as e:  # PIL raises OSError, SyntaxError, ValueError... on bytes that are not a PNG
+            raise BadFrame(row, f"not a decodable PNG ({type(e).__name__}: {_pil_message(e)})") from None
+        if frames[-1].shape != frames[0].shape:
+            raise BadFrame(row, f"a {frames[-1].shape} image where row 0 is {frames[0].shape}")
+    return np.stack(frames)
+
+
+def _pil_message(error: Exception) -> str:
+    """PIL's text without the `<_io.BytesIO object at 0x...>` it names instead of a file."""
+    return str(error).split(" <_io.BytesIO")[0].strip() or "empty message"

@@ -18,11 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import torch
 
 from avavla.data import layout
-from avavla.data.columns import from_arrow
+from avavla.data.columns import BadFrame, from_arrow
 from avavla.data.features import (
     ACTION_KEY, ACTION_PAD_KEY, INDEX_KEYS, PREV_ACTION_KEY, STATE_KEY, camera_of, image_key, is_image,
 )
@@ -122,28 +121,64 @@ class DemoDataset(torch.utils.data.Dataset):
         return arrays
 
     def _load_file(self, chunk: int, file: int) -> dict[str, np.ndarray]:
-        path = layout.require_file(self.meta.data_file(chunk, file), "frames listed in meta/episodes")
+        path = self.meta.data_file(chunk, file)
         stored = [image_key(c) for c in self.cameras if self.meta.features[image_key(c)]["dtype"] == "image"]
-        names = pq.read_schema(path).names
+        names = layout.parquet_columns(path, "frames listed in meta/episodes")
         for key in self.keys + stored:
             if key not in names:
                 raise layout.dataset_error(path, key, "no such column", f"a column for every feature in info.json ({key!r})")
-        table = pq.read_table(path, columns=self.keys)
+        table = layout.read_parquet(path, "frames listed in meta/episodes", columns=self.keys)
         mask = np.isin(table.column("episode_index").to_numpy(), self.episodes)
         table = table.filter(pa.array(mask))
         out = {k: from_arrow(table.column(k), self.meta.features[k], k) for k in self.keys}
+        rows = np.nonzero(mask)[0]  # row numbers in the file, for errors
+        layout.check_episode_rows(path, out, rows, self._placed_in(chunk, file))
+        self._check_finite(path, out, rows)
         for key in stored:
             out[key] = self._load_images(path, key, mask)
         return out
 
+    def _placed_in(self, chunk: int, file: int) -> dict[int, tuple[int, int]]:
+        """{episode: (dataset_from_index, length)} of the selected episodes meta/episodes puts in this file."""
+        eps = self.meta.episodes
+        here = ((eps["data/chunk_index"] == chunk) & (eps["data/file_index"] == file)
+                & np.isin(eps["episode_index"], self.episodes))
+        return {int(e): (int(a), int(n)) for e, a, n in
+                zip(eps["episode_index"][here], eps["dataset_from_index"][here], eps["length"][here])}
+
+    def _check_finite(self, path: Path, arrays: dict[str, np.ndarray], rows: np.ndarray) -> None:
+        """NaN or inf in a state, action or other float feature would reach the loss as NaN."""
+        for key in self.keys:
+            values = arrays[key]
+            if values.dtype.kind != "f":
+                continue
+            bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+            if bad.any():
+                r = int(np.nonzero(bad)[0][0])
+                episode, frame = int(arrays["episode_index"][r]), int(arrays["frame_index"][r])
+                where = f"row {int(rows[r])} (episode {episode}, frame {frame})"
+                raise layout.dataset_error(path, f"{key} at {where}", values[r].tolist(), "finite numbers")
+
+    def _decode(self, path: Path, key: str, mask: np.ndarray | None) -> np.ndarray:
+        """One image column's frames (the rows in `mask`, or all), a bad PNG named by episode and frame."""
+        column = layout.read_parquet(path, "frames listed in meta/episodes", columns=[key]).column(key)
+        rows = np.arange(len(column)) if mask is None else np.nonzero(mask)[0]
+        try:
+            return from_arrow(column if mask is None else column.filter(pa.array(mask)), self.meta.features[key], key)
+        except BadFrame as e:
+            index = layout.read_parquet(path, "frames", columns=["episode_index", "frame_index"])
+            row = int(rows[e.row])
+            episode, frame = (index.column(k)[row].as_py() for k in ("episode_index", "frame_index"))
+            raise layout.dataset_error(path, f"{key} at row {row} (episode {episode}, frame {frame})", e.problem,
+                                       "a PNG image") from None
+
     def _load_images(self, path: Path, key: str, mask: np.ndarray) -> np.ndarray:
         """Decoded PNG frames of one column; with a cache, decoded once per file and memory-mapped after."""
-        feature = self.meta.features[key]
         if self.cache_dir is None:
-            return from_arrow(pq.read_table(path, columns=[key]).column(key).filter(pa.array(mask)), feature, key)
+            return self._decode(path, key, mask)
         cached = decoded_cache_path(self.cache_dir, path, key)
         if not cached.is_file():
-            frames = from_arrow(pq.read_table(path, columns=[key]).column(key), feature, key)
+            frames = self._decode(path, key, None)
             cached.parent.mkdir(parents=True, exist_ok=True)
             tmp = cached.with_name(f"{cached.stem}.partial-{os.getpid()}.npy")
             np.save(tmp, frames)

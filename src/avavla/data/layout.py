@@ -85,13 +85,55 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
+def read_json(path: Path, what: str) -> object:
+    """A JSON file of the dataset; text that is not JSON is named with its line, not a bare JSONDecodeError."""
+    data = require_file(path, what).read_bytes()
+    try:
+        return json.loads(data)
+    except json.JSONDecodeError as e:
+        raise dataset_error(path, "json", f"{e.msg} at line {e.lineno} column {e.colno}",
+                            f"valid JSON ({what})") from None
+    except UnicodeDecodeError as e:
+        raise dataset_error(path, "json", f"bytes that are not text ({e.reason} at byte {e.start})",
+                            f"valid JSON ({what})") from None
+
+
+PARQUET_ERRORS = (pa.ArrowException, OSError)  # what pyarrow raises for a file that is not (all) parquet
+
+
+def unreadable_parquet(path: Path, what: str, error: Exception) -> ValueError:
+    found = f"{type(error).__name__}: {str(error).strip().splitlines()[0] if str(error).strip() else ''}"
+    return dataset_error(path, "file", found, f"a readable parquet file ({what}); it is truncated, empty or "
+                                              f"overwritten: restore it or collect the dataset again")
+
+
+def read_parquet(path: Path, what: str, columns: list[str] | None = None) -> pa.Table:
+    """pq.read_table of a file that must exist; a damaged file is named instead of a bare ArrowInvalid."""
+    require_file(path, what)
+    try:
+        return pq.read_table(path, columns=columns)
+    except PARQUET_ERRORS as e:
+        raise unreadable_parquet(path, what, e) from e
+
+
+def parquet_columns(path: Path, what: str) -> list[str]:
+    require_file(path, what)
+    try:
+        return pq.read_schema(path).names
+    except PARQUET_ERRORS as e:
+        raise unreadable_parquet(path, what, e) from e
+
+
 def read_info(root: Path) -> dict:
     """meta/info.json, checked for the fields the loader relies on."""
-    path = require_file(root / INFO_PATH, "dataset schema")
-    info = json.loads(path.read_text())
+    path = root / INFO_PATH
+    info = read_json(path, "dataset schema")
+    if not isinstance(info, dict):
+        raise dataset_error(path, "(top level)", type(info).__name__, "an object (LeRobot v3 info.json)")
     for field in REQUIRED_INFO:
         if field not in info:
             raise dataset_error(path, field, "nothing", "a value (LeRobot v3 info.json)")
+    _check_info_types(path, info)
     if not str(info["codebase_version"]).startswith("v3"):
         raise dataset_error(path, "codebase_version", info["codebase_version"], f"{CODEBASE_VERSION!r}")
     # the first files, so a template that leaves the root fails here rather than at the first batch
@@ -99,6 +141,23 @@ def read_info(root: Path) -> dict:
     if info.get("video_path"):
         inside_root(root, "video_path", info["video_path"], video_key="key", chunk_index=0, file_index=0)
     return info
+
+
+def _check_info_types(path: Path, info: dict) -> None:
+    if isinstance(info["fps"], bool) or not isinstance(info["fps"], (int, float)) or not info["fps"] > 0:
+        raise dataset_error(path, "fps", info["fps"], "a positive number")
+    for field in ("total_episodes", "total_frames"):
+        if isinstance(info[field], bool) or not isinstance(info[field], int) or info[field] < 0:
+            raise dataset_error(path, field, info[field], "a non-negative integer")
+    if not isinstance(info["features"], dict):
+        raise dataset_error(path, "features", type(info["features"]).__name__, "an object {key: {dtype, shape}}")
+    for key, feat in info["features"].items():
+        if not isinstance(feat, dict) or not isinstance(feat.get("dtype"), str):
+            raise dataset_error(path, f"features.{key}", feat, "an object with a 'dtype' string and a 'shape' list")
+        shape = feat.get("shape")
+        if not isinstance(shape, list) or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0
+                                                  for d in shape):
+            raise dataset_error(path, f"features.{key}.shape", shape, "a list of non-negative integers")
 
 
 def load_meta(root: str | Path) -> DatasetMeta:
@@ -112,6 +171,16 @@ def load_meta(root: str | Path) -> DatasetMeta:
     n_eps = len(episodes["episode_index"])
     if n_eps != info["total_episodes"]:
         raise dataset_error(root / INFO_PATH, "total_episodes", info["total_episodes"], f"{n_eps} (rows in meta/episodes)")
+    spans = episodes["dataset_to_index"] - episodes["dataset_from_index"]
+    if np.any(spans != episodes["length"]) or np.any(episodes["length"] < 1):
+        k = int(np.nonzero((spans != episodes["length"]) | (episodes["length"] < 1))[0][0])
+        raise dataset_error(root / "meta/episodes", f"length of episode {int(episodes['episode_index'][k])}",
+                            int(episodes["length"][k]),
+                            f"dataset_to_index - dataset_from_index = {int(spans[k])}, and >= 1")
+    n_frames = int(np.sum(episodes["length"]))
+    if n_frames != info["total_frames"]:
+        raise dataset_error(root / INFO_PATH, "total_frames", info["total_frames"],
+                            f"{n_frames} (the sum of meta/episodes lengths)")
     return DatasetMeta(root=root, info=info, tasks=tasks, episodes=episodes)
 
 
@@ -137,7 +206,7 @@ def write_tasks(path: Path, tasks: list[str]) -> None:
 
 def read_tasks(path: Path) -> list[str]:
     """Instruction strings ordered by task_index; accepts the task as a column or a pandas index."""
-    table = pq.read_table(require_file(path, "task strings"))
+    table = read_parquet(path, "task strings")
     names = table.column_names
     task_col = next((c for c in ("task", "__index_level_0__") if c in names), None)
     if task_col is None or "task_index" not in names:
@@ -159,7 +228,7 @@ def read_episodes(root: Path) -> dict[str, np.ndarray]:
     files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     if not files:
         raise ValueError(f"{root / 'meta' / 'episodes'}: missing file (episode index, e.g. chunk-000/file-000.parquet)")
-    table = pa.concat_tables([pq.read_table(f) for f in files], promote_options="permissive")
+    table = pa.concat_tables([read_parquet(f, "episode index") for f in files], promote_options="permissive")
     for col in EPISODE_COLUMNS:
         if col not in table.column_names:
             raise dataset_error(files[0], col, "no such column", f"columns {list(EPISODE_COLUMNS)}")
@@ -172,6 +241,36 @@ def read_episodes(root: Path) -> dict[str, np.ndarray]:
         else:
             out[name] = col.to_numpy(zero_copy_only=False)[order]
     return out
+
+
+def check_episode_rows(path: Path, columns: dict[str, np.ndarray], rows: np.ndarray,
+                       expected: dict[int, tuple[int, int]]) -> None:
+    """The frames of data file `path` against meta/episodes, so a shard that lost rows or a whole
+    episode is refused rather than loaded short (issue 10: 827 of 873 frames, silently).
+
+    columns: its episode_index, frame_index and index columns; rows: their row numbers in the file;
+    expected: {episode: (dataset_from_index, length)} of the episodes meta/episodes places there.
+    Each must have `length` rows with frame_index 0..length-1 and index from..from+length-1.
+    """
+    episode, frame, index = (columns[k] for k in ("episode_index", "frame_index", "index"))
+    order = np.lexsort((index, episode))  # rows grouped by episode, each in index order
+    found, firsts, counts = np.unique(episode[order], return_index=True, return_counts=True)
+    groups = {int(e): order[a : a + n] for e, a, n in zip(found, firsts, counts)}
+    stray = sorted(set(groups) - set(expected))
+    if stray:
+        raise dataset_error(path, "episode_index", stray[:10], f"only the episodes meta/episodes places in this file "
+                                                               f"({sorted(expected)[:10]})")
+    for ep, (start, length) in expected.items():
+        sel = groups.get(ep, np.zeros(0, np.int64))
+        if len(sel) != length:
+            raise dataset_error(path, f"rows of episode {ep}", len(sel), f"{length} (its length in meta/episodes)")
+        for name, got, want in (("frame_index", frame[sel], np.arange(length)),
+                                ("index", index[sel], start + np.arange(length))):
+            bad = np.nonzero(got != want)[0]
+            if len(bad):
+                k = int(bad[0])
+                raise dataset_error(path, f"{name} at row {int(rows[sel[k]])} (episode {ep})", int(got[k]),
+                                    f"{int(want[k])}: an episode's frames are numbered without gaps")
 
 
 def check_feature(meta: DatasetMeta, key: str, dtype: tuple[str, ...] | None = None, shape: list[int] | None = None) -> dict:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avavla.data.layout import STATS_PATH, require_file
+from avavla.data.layout import INFO_PATH, STATS_PATH, dataset_error, read_info, read_json
 
 STAT_NAMES = ("mean", "std", "min", "max", "count")
 
@@ -60,13 +60,47 @@ def write_stats(root: Path, stats: dict[str, dict[str, np.ndarray]]) -> None:
 
 
 def load_stats(root: str | Path) -> dict[str, dict[str, np.ndarray]]:
-    """meta/stats.json as {feature key: {"mean", "std", "min", "max", "count", ...: np.ndarray}}."""
-    path = require_file(Path(root) / STATS_PATH, "normalisation statistics")
-    raw = json.loads(path.read_text())
+    """meta/stats.json as {feature key: {"mean", "std", "min", "max", "count", ...: np.ndarray}}.
+
+    Refused, naming the feature and statistic: text that is not JSON, a statistic that is not an
+    array of finite numbers, a negative std, and (when meta/info.json is there) a shape other than
+    the feature's: a policy normalising with them would otherwise fail, or go NaN, mid-training.
+    """
+    root = Path(root)
+    path = root / STATS_PATH
+    raw = read_json(path, "normalisation statistics")
+    if not isinstance(raw, dict):
+        raise dataset_error(path, "(top level)", type(raw).__name__, "an object {feature key: {stat: array}}")
+    features = read_info(root)["features"] if (root / INFO_PATH).is_file() else {}
     out = {}
     for key, st in raw.items():
+        if not isinstance(st, dict):
+            raise dataset_error(path, key, type(st).__name__, "an object {stat: array}")
         missing = [s for s in ("mean", "std", "min", "max") if s not in st]
         if missing:
             raise ValueError(f"{path}: field {key!r}: found stats {sorted(st)}, expected also {missing}")
-        out[key] = {s: np.asarray(v, dtype=np.int64 if s == "count" else np.float32) for s, v in st.items()}
+        out[key] = {s: _stat_array(path, key, s, v) for s, v in st.items()}
+        if key in features:
+            _check_shapes(path, key, out[key], features[key])
     return out
+
+
+def _stat_array(path: Path, key: str, name: str, value: object) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.int64 if name == "count" else np.float32)
+    except (TypeError, ValueError, OverflowError):
+        raise dataset_error(path, f"{key}.{name}", value, "a number or a (nested) list of numbers") from None
+    if name in ("mean", "std", "min", "max") and not np.isfinite(arr).all():
+        raise dataset_error(path, f"{key}.{name}", arr.tolist(), "finite numbers")
+    if name == "std" and (arr < 0).any():
+        raise dataset_error(path, f"{key}.{name}", arr.tolist(), "values >= 0")
+    return arr
+
+
+def _check_shapes(path: Path, key: str, st: dict[str, np.ndarray], feature: dict) -> None:
+    """array_stats' shapes: (3, 1, 1) per channel for images, the feature's shape otherwise."""
+    want = (3, 1, 1) if feature["dtype"] in ("image", "video") else tuple(feature["shape"]) or (1,)
+    for name in ("mean", "std", "min", "max"):
+        if st[name].shape != want:
+            raise dataset_error(path, f"{key}.{name}", f"shape {list(st[name].shape)}",
+                                f"shape {list(want)} (features.{key} in {INFO_PATH})")

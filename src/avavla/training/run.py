@@ -24,7 +24,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from avavla.policy import AVAPolicy
-from avavla.utils.io import atomic_dir, recover_interrupted_swap
+from avavla.utils.io import atomic_dir, atomic_write_text, recover_interrupted_swap, remove_stale_temps
 
 STATE_PT, STATE_JSON = "trainer_state.pt", "trainer_state.json"
 
@@ -117,6 +117,28 @@ class JsonlLogger:
         if self.wandb is not None:
             self.wandb.log({f"{stage}/{k}": v for k, v in metrics.items()}, step=step)
 
+    def rewind(self, stage: str, step: int | None) -> int:
+        """Drop `stage`'s lines after `step` (all of them for None), atomically: a killed run logged
+        steps past its last checkpoint, and the resumed run logs them again (issue 10). A line torn
+        by the kill is dropped too. Returns how many lines went."""
+        if not self.enabled or not self.path.exists():
+            return 0
+        lines = self.path.read_text().splitlines()
+        keep = [ln for ln in lines if _kept(ln, stage, step)]
+        if len(keep) < len(lines):
+            atomic_write_text(self.path, "".join(ln + "\n" for ln in keep))
+        return len(lines) - len(keep)
+
+
+def _kept(line: str, stage: str, step: int | None) -> bool:
+    try:
+        row = json.loads(line)
+    except json.JSONDecodeError:
+        return False
+    if not isinstance(row, dict):
+        return False
+    return row.get("stage") != stage or (step is not None and row.get("step", 0) <= step)
+
 
 # ---------------------------------------------------------------------------- the stage context
 @dataclass
@@ -178,8 +200,13 @@ class StageRun:
         self.barrier()
 
     def status(self) -> dict | None:
-        """{"step", "done", ...} of this stage's checkpoint, or None if there is none."""
+        """{"step", "done", ...} of this stage's checkpoint, or None if there is none.
+
+        First undoes what a kill left: a half-done folder swap, and (rank 0) stale temporary folders.
+        """
         recover_interrupted_swap(self.dir)
+        if self.is_main:
+            remove_stale_temps(self.dir)
         path = self.dir / STATE_JSON
         return json.loads(path.read_text()) if path.exists() else None
 
