@@ -170,13 +170,20 @@ class AVAConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> AVAConfig:
-        """A saved config; fields it predates take the value that reproduces the model it was saved with."""
+        """A saved config; fields it predates take the value that reproduces the model it was saved with.
+
+        AVAConfig.load reads any policy's config.json: its `policy` field picks the class (CoTConfig).
+        """
         data = json.loads(Path(path).read_text())
-        return cls.from_dict({**LEGACY_DEFAULTS, **data} if isinstance(data, dict) else data)
+        if not isinstance(data, dict):
+            return cls.from_dict(data)
+        if cls is AVAConfig:
+            cls = config_class(data)
+        return cls.from_dict({**LEGACY_DEFAULTS, **data})
 
     def with_overrides(self, overrides: dict) -> AVAConfig:
         """A copy with fields replaced (validated again)."""
-        return AVAConfig.from_dict({**self.to_dict(), **overrides})
+        return type(self).from_dict({**self.to_dict(), **overrides})
 
     @property
     def n_tokens(self) -> int:
@@ -276,3 +283,92 @@ PRESETS: dict[str, dict] = {
         train_steps=3,
     ),
 }
+
+
+@dataclass
+class CoTConfig(AVAConfig):
+    """The explicit chain-of-thought baseline (issue 11): AVA-VLA's encoder psi and action head, with a
+    causal text decoder that writes the frame's reasoning before the action instead of the latent loop.
+    The latent-loop fields it inherits (reasoning_*, gate, tau, max_steps) are unused."""
+
+    policy: str = "cot"  # the policy this config builds; config.json's dispatch key (AVA-VLA configs lack it)
+    decoder_layers: int = 2  # causal transformer blocks (self-attention, cross-attention to o~, MLP)
+    decoder_heads: int = 4  # attention heads of each block
+    decoder_width: int = 128  # token width of the decoder
+    decoder_mlp: int = 512  # hidden width of each block's MLP
+    max_reasoning_tokens: int = 48  # generated tokens at most (the templated labels use ~15-20)
+    truncate_tokens: int | None = None  # matched-budget variant: stop reasoning after this many tokens (None: off)
+    truncate_ms: float | None = None  # ... or once the control step has run this long, encoding included (None: off)
+    reasoning_weight: float = 1.0  # weight of the token cross-entropy beside the action loss in training
+    vocab: tuple[str, ...] = ()  # reasoning words (ids after the specials); built from label.reasoning when empty
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.vocab = tuple(self.vocab)
+        if self.policy != "cot":
+            raise ValueError(f"policy={self.policy!r}: a CoTConfig builds the 'cot' policy")
+        for name in ("decoder_layers", "decoder_heads", "decoder_width", "decoder_mlp", "max_reasoning_tokens"):
+            if not 1 <= getattr(self, name) <= COT_SIZE_LIMITS[name]:
+                raise ValueError(f"{name}={getattr(self, name)} must be in [1, {COT_SIZE_LIMITS[name]}]")
+        if self.decoder_width % self.decoder_heads:
+            raise ValueError(f"decoder_width={self.decoder_width} is not divisible by "
+                             f"decoder_heads={self.decoder_heads}")
+        if self.truncate_tokens is not None and self.truncate_tokens < 0:
+            raise ValueError(f"truncate_tokens={self.truncate_tokens} must be >= 0 (None: no token budget)")
+        if self.truncate_ms is not None and self.truncate_ms <= 0:
+            raise ValueError(f"truncate_ms={self.truncate_ms} must be > 0 (None: no time budget)")
+        if self.reasoning_weight < 0:
+            raise ValueError(f"reasoning_weight={self.reasoning_weight} must be >= 0")
+        if "latent" in self.history:  # z_(t-1) is the latent loop's; the decoder carries nothing between steps
+            raise ValueError(f"history={self.history} includes 'latent', which only AVA-VLA has; use ['action'] or []")
+        self._check_vocab()
+
+    def _check_vocab(self) -> None:
+        if len(self.vocab) > COT_SIZE_LIMITS["vocab"]:
+            raise ValueError(f"vocab has {len(self.vocab)} words; expected at most {COT_SIZE_LIMITS['vocab']}")
+        bad = next((w for w in self.vocab if not w or any(c.isspace() for c in w) or w.startswith("<")), None)
+        if bad is not None:
+            raise ValueError(f"vocab word {bad!r}: words are non-empty, without spaces, and '<' starts the specials")
+        if len(set(self.vocab)) != len(self.vocab):
+            raise ValueError("vocab repeats a word; each word needs one id")
+
+    @classmethod
+    def preset(cls, name: str = "small", **overrides) -> CoTConfig:
+        """AVAConfig's preset `name` (the encoder and head) with the decoder sizes of COT_PRESETS[name]."""
+        return super().preset(name, **{**COT_PRESETS.get(name, {}), **overrides})
+
+    @classmethod
+    def from_ava(cls, cfg: AVAConfig, **overrides) -> CoTConfig:
+        """The CoT baseline on `cfg`'s encoder and action head, decoder sized by cfg's preset."""
+        ava = {f.name: getattr(cfg, f.name) for f in dataclasses.fields(AVAConfig)}
+        return cls.from_dict({**ava, **COT_PRESETS.get(cfg.preset_name, {}), **overrides})
+
+
+COT_SIZE_LIMITS = {"decoder_layers": 256, "decoder_heads": 1024, "decoder_width": 65536, "decoder_mlp": 262144,
+                   "max_reasoning_tokens": 8192, "vocab": 1_000_000}
+COT_PRESETS: dict[str, dict] = {
+    "small": {},
+    "paper": dict(decoder_layers=4, decoder_heads=8, decoder_width=512, decoder_mlp=2048),
+    "tiny": dict(decoder_layers=1, decoder_heads=2, decoder_width=32, decoder_mlp=64, max_reasoning_tokens=24),
+}
+MODEL_CONFIGS: dict[str, type[AVAConfig]] = {"ava": AVAConfig, "cot": CoTConfig}
+
+
+def policy_name(cfg: AVAConfig) -> str:
+    """Which policy a config builds: "ava" (AVA-VLA) or "cot" (the explicit chain-of-thought baseline)."""
+    return getattr(cfg, "policy", "ava")
+
+
+def config_class(data: dict) -> type[AVAConfig]:
+    """The config class of a saved model config (a dict of fields), by its `policy` field."""
+    return lookup("policy", data.get("policy", "ava"), MODEL_CONFIGS)
+
+
+def config_for_policy(cfg: AVAConfig, name: str) -> AVAConfig:
+    """`cfg` as the config of policy `name`, keeping the encoder and head fields (CoT fields dropped for "ava")."""
+    lookup("policy", name, MODEL_CONFIGS)
+    if name == policy_name(cfg):
+        return cfg
+    if name == "cot":
+        return CoTConfig.from_ava(cfg)
+    return AVAConfig.from_dict({f.name: getattr(cfg, f.name) for f in dataclasses.fields(AVAConfig)})

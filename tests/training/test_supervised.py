@@ -177,3 +177,29 @@ def test_recipe_files_load_on_top_of_their_preset(suite):
     assert cfg.ppo.bc_coef == TrainConfig.preset_config("small").ppo.bc_coef  # unnamed fields: the preset's
     collect = parse_args(["--config", str(path)])  # `avavla collect --config` records what the model reads
     assert collect.cameras == cfg.model.cameras and collect.out == cfg.data.root and collect.suite == suite
+
+
+def test_resume_leaves_no_duplicate_steps_in_the_log(dataset, tmp_path, monkeypatch):
+    from avavla.training.run import StageRun
+
+    class Killed(Exception):
+        pass
+
+    real_save = StageRun.save
+
+    def save_then_die_before_the_last(self, policy, step, done, **kw):
+        if done:
+            raise Killed  # logged steps 15 and 20 past the step-10 checkpoint, as a kill there would
+        real_save(self, policy, step, done, **kw)
+
+    cfg = tiny_cfg(dataset, tmp_path / "run", **{"bc.steps": 20, "bc.ckpt_every": 10, "bc.log_every": 5})
+    monkeypatch.setattr(StageRun, "save", save_then_die_before_the_last)
+    with pytest.raises(Killed):
+        train(cfg, ["bc"], show_progress=False)
+    log = tmp_path / "run" / "log.jsonl"
+    killed = [json.loads(line)["step"] for line in log.read_text().splitlines()]
+    assert killed[:4] == [5, 10, 15, 20]
+    monkeypatch.setattr(StageRun, "save", real_save)
+    train(cfg, ["bc"], resume=True, show_progress=False)
+    steps = [json.loads(line)["step"] for line in log.read_text().splitlines()]
+    assert steps == killed  # 15 and 20 once each: the killed run's copies were dropped on resume

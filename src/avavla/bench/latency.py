@@ -1,11 +1,16 @@
 """`avavla bench latency`: the paper's latency table, measured side by side in one run.
 
 Batch 1: direct (depth 1), fixed depths 3 / 5 / 10 and adaptive exit, each through the public
-`policy.infer` (numpy in, numpy out). Batch 32: dynamic batching against synchronous execution
-with exit depths spread over 1..10. The configurations are interleaved call by call so that
-machine noise hits them alike. With `--policy DIR` the adaptive row uses the trained gate; a
-fresh model's gate is uncalibrated, so there the exit depths are scheduled (`exit_at`) while the
-gate is still evaluated every iteration, and the JSON says which (`exit_source`).
+`policy.infer` (numpy in, numpy out), beside the explicit chain-of-thought baseline on the same
+encoder config (issue 11): `cot_full` writes its whole reasoning, `cot_matched` is truncated to the
+adaptive row's latency (its time budget is the median adaptive call so far in this run), `cot_0`
+writes none (the encoder and read-out it pays whatever it writes). Batch 32: dynamic batching
+against synchronous execution with exit depths spread over 1..10. The configurations are
+interleaved call by call so that machine noise hits them alike. With `--policy DIR` the adaptive
+row uses the trained gate; a fresh model's gate is uncalibrated, so there the exit depths are
+scheduled (`exit_at`) while the gate is still evaluated every iteration, and the JSON says which
+(`exit_source`). Likewise `--cot DIR` times a trained CoT decoder up to its own <eos>; a fresh one
+writes a scheduled number of tokens, the templated labels' median length (`token_source`).
 """
 
 from __future__ import annotations
@@ -19,12 +24,16 @@ import numpy as np
 import torch
 
 from avavla.bench.report import emit
-from avavla.config import AVAConfig
-from avavla.policy import AVAPolicy
+from avavla.config import AVAConfig, CoTConfig
+from avavla.model.tokenizer import WordTokenizer
+from avavla.policy import AVAPolicy, CoTPolicy
 from avavla.policy.inputs import check_observation
 from avavla.utils.fake import fake_obs
 
-TARGETS = {"adaptive_over_direct_max": 1.15, "iteration_over_encoder_max": 0.25, "dynamic_reduction_min": 0.40}
+# cot_full_over_adaptive: the paper's latency table, CoT-VLA 892 ms against 145 ms adaptive (6.2x)
+TARGETS = {"adaptive_over_direct_max": 1.15, "iteration_over_encoder_max": 0.25, "dynamic_reduction_min": 0.40,
+           "cot_full_over_adaptive_min": 6.0}
+COT_ROWS = ("cot_full", "cot_matched", "cot_0")
 
 
 def _summary(ms: list[float]) -> dict:
@@ -46,21 +55,37 @@ def _interleaved(fns: dict, n: int, warmup: int) -> dict[str, list[float]]:
     return times
 
 
-def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, trained_gate: bool) -> dict:
+def fresh_cot(policy: AVAPolicy, tokens: int | None = None) -> tuple[CoTPolicy, int]:
+    """An untrained CoT baseline on `policy`'s encoder and head config, with the vocabulary of the templated
+    reasoning labels (synthetic episodes), and the token count to schedule: `tokens`, else their median length."""
+    from avavla.data.synthetic import SYNTHETIC_TASKS, synthetic_episode
+
+    texts = [t for i, task in enumerate(SYNTHETIC_TASKS)
+             for t in synthetic_episode(task, 40, seed=i).frames["label.reasoning"]]
+    cot = CoTPolicy(CoTConfig.from_ava(policy.config, vocab=WordTokenizer.vocabulary(texts)))
+    return cot, tokens if tokens is not None else int(np.median([len(WordTokenizer.split(t)) for t in texts]))
+
+
+def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, trained_gate: bool,
+                 cot: CoTPolicy, cot_tokens: int | None = None) -> dict:
+    """cot_tokens: the token count scheduled on an untrained decoder (None: `cot` runs to its own <eos>)."""
     cfg = policy.config
     obs = fake_obs(cfg, None)
     policy.reset()
     steps_used: list[int] = []
+    adaptive_ms: list[float] = []  # the budget of cot_matched: the median adaptive call so far
 
     def run(depth: int | None, fused: bool = True):
         def fn():
             cfg.fused_inference = fused
             if depth is None:  # adaptive
+                t0 = time.perf_counter()
                 policy.set_exit(tau=cfg.tau, min_steps=cfg.min_steps, max_steps=cfg.max_steps)
                 if trained_gate:
                     out = policy.infer(obs)
                 else:
                     out = _infer_scheduled(policy, obs, adaptive_depth)
+                adaptive_ms.append(1e3 * (time.perf_counter() - t0))
                 steps_used.append(int(out["reasoning_steps"]))
             else:
                 policy.set_exit(tau=2.0, min_steps=depth, max_steps=depth)  # tau > 1: never exits early
@@ -69,20 +94,39 @@ def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, tr
         return fn
 
     validated = check_observation(obs, cfg, batched=False)
+    cot_obs, tokens_used = fake_obs(cot.config, None), {k: [] for k in COT_ROWS}
+    cot.reset()
+
+    def run_cot(row: str):
+        def fn():
+            scheduled = cot_tokens or 0  # an untrained decoder's <eos> is suppressed until the schedule's count
+            budget = {"cot_full": dict(tokens=cot_tokens), "cot_0": dict(tokens=0),
+                      "cot_matched": dict(tokens=cot_tokens, ms=float(np.median(adaptive_ms[-n:])))}[row]
+            cot.set_truncate(**budget, min_tokens=scheduled if row != "cot_0" else 0)
+            tokens_used[row].append(int(cot.infer(cot_obs)["reasoning_tokens"]))
+        return fn
+
     # the *_modules rows run the same calls through the nn.Modules (fused_inference=False)
     fns = {"direct": run(1), "fixed_3": run(3), "fixed_5": run(5), "fixed_10": run(10), "adaptive": run(None),
            "direct_modules": run(1, fused=False), "fixed_10_modules": run(10, fused=False),
-           "encoder": lambda: _encode_synced(policy, validated)}
+           "encoder": lambda: _encode_synced(policy, validated), **{row: run_cot(row) for row in COT_ROWS}}
     with torch.inference_mode():
         times = _interleaved(fns, n, warmup)
     rows = {k: _summary(v) for k, v in times.items()}
     rows["adaptive"]["mean_steps"] = float(np.mean(steps_used[-n:]))
+    for row in COT_ROWS:
+        rows[row]["mean_steps"] = float(np.mean(tokens_used[row][-n:]))  # tokens written per step
     for d, key in ((1, "direct"), (3, "fixed_3"), (5, "fixed_5"), (10, "fixed_10"), (1, "direct_modules"),
                    (10, "fixed_10_modules")):
         rows[key]["mean_steps"] = float(d)
     iteration_ms = (rows["fixed_10"]["p50_ms"] - rows["direct"]["p50_ms"]) / 9
     modules_ms = (rows["fixed_10_modules"]["p50_ms"] - rows["direct_modules"]["p50_ms"]) / 9
-    return {"rows": rows, "iteration_ms": iteration_ms, "iteration_ms_modules": modules_ms,
+    written = rows["cot_full"]["mean_steps"]
+    cot_info = {"ms_per_token": (rows["cot_full"]["p50_ms"] - rows["cot_0"]["p50_ms"]) / max(written, 1.0),
+                "tokens_full": written, "tokens_matched": rows["cot_matched"]["mean_steps"],
+                "matched_budget_ms": float(np.median(adaptive_ms[-n:])),
+                "token_source": "decoder (<eos>)" if cot_tokens is None else f"schedule ({cot_tokens} tokens)"}
+    return {"rows": rows, "iteration_ms": iteration_ms, "iteration_ms_modules": modules_ms, "cot": cot_info,
             "exit_source": "gate" if trained_gate else f"schedule (exit at {adaptive_depth}, gate evaluated)"}
 
 
@@ -166,9 +210,13 @@ def bench_batch32(policy: AVAPolicy, n: int, warmup: int, batch: int, seed: int 
 
 
 def run_benchmark(policy: AVAPolicy, n: int = 200, warmup: int = 20, adaptive_depth: int = 2,
-                  trained_gate: bool = False, batch: int = 32) -> dict:
+                  trained_gate: bool = False, batch: int = 32, cot: CoTPolicy | None = None,
+                  cot_tokens: int | None = None) -> dict:
+    """cot: a trained CoT baseline, run to its own <eos> unless cot_tokens schedules a count; None: a fresh one."""
     policy.eval()
-    b1 = bench_batch1(policy, n, warmup, adaptive_depth, trained_gate)
+    if cot is None:
+        cot, cot_tokens = fresh_cot(policy, cot_tokens)
+    b1 = bench_batch1(policy, n, warmup, adaptive_depth, trained_gate, cot.eval(), cot_tokens)
     b32 = bench_batch32(policy, max(n // 2, 10), max(warmup // 2, 3), batch)
     r = b1["rows"]
     # ratios of medians: one slow call (a page fault, the OS) moves a mean, not a median
@@ -176,10 +224,12 @@ def run_benchmark(policy: AVAPolicy, n: int = 200, warmup: int = 20, adaptive_de
               "iteration_over_encoder": b1["iteration_ms"] / r["encoder"]["p50_ms"],
               **{f"fixed_{d}_over_direct": r[f"fixed_{d}"]["p50_ms"] / r["direct"]["p50_ms"] for d in (3, 5, 10)},
               "dynamic_reduction": b32["reasoning_latency_reduction"],
-              "dynamic_reduction_e2e": b32["e2e_latency_reduction"]}
+              "dynamic_reduction_e2e": b32["e2e_latency_reduction"],
+              **{f"{row}_over_adaptive": r[row]["p50_ms"] / r["adaptive"]["p50_ms"] for row in COT_ROWS}}
     checks = {"adaptive_over_direct": ratios["adaptive_over_direct"] <= TARGETS["adaptive_over_direct_max"],
               "iteration_over_encoder": ratios["iteration_over_encoder"] <= TARGETS["iteration_over_encoder_max"],
-              "dynamic_reduction": ratios["dynamic_reduction"] >= TARGETS["dynamic_reduction_min"]}
+              "dynamic_reduction": ratios["dynamic_reduction"] >= TARGETS["dynamic_reduction_min"],
+              "cot_full_over_adaptive": ratios["cot_full_over_adaptive"] >= TARGETS["cot_full_over_adaptive_min"]}
     return {"batch1": b1, "batch32": b32, "ratios": ratios, "targets": TARGETS, "meets_target": checks,
             "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads(),
                         "device": policy.config.device, "preset": policy.config.preset_name}}
@@ -189,7 +239,8 @@ def format_report(res: dict, command: str) -> str:
     lines = ["batch 1 (policy.infer, numpy in/out)",
              f"{'mode':<17} {'steps':>6} {'mean ms':>8} {'p50 ms':>8} {'p90 ms':>8} {'Hz':>8} {'p50 x direct':>13}"]
     rows = res["batch1"]["rows"]
-    for name in ("direct", "fixed_3", "fixed_5", "fixed_10", "adaptive", "direct_modules", "fixed_10_modules"):
+    for name in ("direct", "fixed_3", "fixed_5", "fixed_10", "adaptive", "direct_modules", "fixed_10_modules",
+                 *COT_ROWS):
         r = rows[name]
         lines.append(f"{name:<17} {r['mean_steps']:>6.2f} {r['mean_ms']:>8.3f} {r['p50_ms']:>8.3f} {r['p90_ms']:>8.3f} "
                      f"{r['hz']:>8.1f} {r['p50_ms'] / rows['direct']['p50_ms']:>13.3f}")
@@ -199,6 +250,11 @@ def format_report(res: dict, command: str) -> str:
                  f"{res['batch1']['iteration_ms_modules']:.3f} ms, "
                  f"{res['batch1']['iteration_ms_modules'] / res['batch1']['iteration_ms']:.2f}x the fused one")
     lines.append(f"adaptive exit source: {res['batch1']['exit_source']}")
+    c, ratios = res["batch1"]["cot"], res["ratios"]
+    lines.append(f"explicit CoT (steps = tokens; {c['token_source']}): {c['tokens_full']:.1f} tokens per step at "
+                 f"{c['ms_per_token']:.3f} ms per token; full reasoning p50 {ratios['cot_full_over_adaptive']:.2f}x "
+                 f"adaptive (paper: 6.2x); truncated to the adaptive latency ({c['matched_budget_ms']:.3f} ms): "
+                 f"{c['tokens_matched']:.1f} tokens, {ratios['cot_matched_over_adaptive']:.2f}x adaptive")
     b = res["batch32"]
     lines.append(f"\nbatch {b['batch_size']} (exit depths spread evenly over 1..10, mean {b['exit_depths_mean']:.1f})")
     for m in ("dynamic", "synchronous"):
@@ -221,6 +277,8 @@ def cli_main(argv: list[str]) -> int:
     ap.add_argument("--n", type=int, default=200, help="timed calls per configuration")
     ap.add_argument("--warmup", type=int, default=20)
     ap.add_argument("--adaptive-depth", type=int, default=2, help="scheduled exit depth for a fresh model's gate")
+    ap.add_argument("--cot", help="a trained CoT baseline's checkpoint (default: a fresh one on the policy's config)")
+    ap.add_argument("--cot-tokens", type=int, help="tokens a fresh CoT decoder writes (default: the labels' median)")
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     ap.add_argument("--json", help="write every figure to this JSON file")
     args = ap.parse_args(argv)
@@ -232,7 +290,12 @@ def cli_main(argv: list[str]) -> int:
         policy = AVAPolicy.from_pretrained(args.policy, **overrides)
     else:
         policy = AVAPolicy(AVAConfig.preset(args.preset, **overrides))
-    res = run_benchmark(policy, args.n, args.warmup, args.adaptive_depth, trained_gate=bool(args.policy))
+    if isinstance(policy, CoTPolicy):
+        raise SystemExit(f"avavla bench latency: --policy {args.policy} is a CoT baseline; pass AVA-VLA's checkpoint "
+                         f"as --policy and the CoT one as --cot")
+    cot = CoTPolicy.from_pretrained(args.cot, **overrides) if args.cot else None
+    res = run_benchmark(policy, args.n, args.warmup, args.adaptive_depth, trained_gate=bool(args.policy), cot=cot,
+                        cot_tokens=args.cot_tokens)
     return emit(res, "latency", argv, format_report, args.json)
 
 

@@ -22,8 +22,12 @@ push/press tasks, whose gripper closes into a fist from the start. Labels use th
 
 `label.gripper_closed` is the physical finger opening (state[3], 1.0 = open) below 0.8: it reads
 ~0.4 closed on a puck and ~0.26 closed on nothing; the commanded grab effort is in action[3].
-`label.progress` is frame_index / (length - 1). `label.reasoning` is the templated text an
-explicit chain-of-thought baseline is trained to emit, e.g. "move puck; target 0.12 0.61 0.03; gripper closed".
+`label.progress` is frame_index / (length - 1). `label.reasoning` is the templated text the
+explicit chain-of-thought baseline (model/cot.py) is trained to emit: sub-task and object, the
+expert's target, the direction the hand must go to reach it and the gripper's state and intent,
+e.g. "move puck; target 0.12 0.61 0.03; go left up; gripper closed" or "...; gripper open then closed"
+(ECoT's sub-task / move / gripper fields). Datasets written before the direction and intent were
+added carry the shorter "move puck; target 0.12 0.61 0.03; gripper closed"; both load and train.
 """
 
 from __future__ import annotations
@@ -37,6 +41,10 @@ CONTACT_SLACK = 0.02  # m, margin over the episode's closest hand-object approac
 MOVE_THRESHOLD = 0.02  # m, object displacement since contact that counts as moving it
 SETTLE_RADIUS = 0.02  # m, distance to the final object position that counts as placed
 GRIPPER_CLOSED_BELOW = 0.8  # finger opening (1.0 open) under which the gripper is closed
+DIRECTION_DEADBAND = 0.01  # m, target - hand offsets below this on an axis name no direction on it
+INTENT_LOOKAHEAD = 10  # frames: the gripper's state this far ahead is its intent ("open then closed")
+# words for the sign of (target - hand) per axis: Meta-World's x runs across the table, y away from the base
+DIRECTION_WORDS = (("left", "right"), ("back", "forward"), ("down", "up"))
 
 # What the expert manipulates in each task, for the reasoning text (default "object").
 OBJECT_NOUNS = {
@@ -94,10 +102,21 @@ def progress(length: int) -> np.ndarray:
     return (np.arange(length) / (length - 1)).astype(np.float32)
 
 
-def reasoning_text(phase: int, noun: str, target: np.ndarray, gripper_closed: bool) -> str:
-    """The templated chain-of-thought of one frame."""
+def direction(offset: np.ndarray) -> str:
+    """Words for where the hand must go, from target - hand (3,): "left up", or "stay" when it is there."""
+    words = [pair[int(v > 0)] for pair, v in zip(DIRECTION_WORDS, offset) if abs(v) >= DIRECTION_DEADBAND]
+    return " ".join(words) or "stay"
+
+
+def reasoning_text(phase: int, noun: str, target: np.ndarray, gripper_closed: bool, hand: np.ndarray | None = None,
+                   closed_soon: bool | None = None) -> str:
+    """The templated chain-of-thought of one frame; without `hand` / `closed_soon`, the older, shorter form."""
     xyz = " ".join(f"{v:.2f}" for v in target)
-    return f"{PHASES[phase]} {noun}; target {xyz}; gripper {'closed' if gripper_closed else 'open'}"
+    go = "" if hand is None else f"; go {direction(np.asarray(target) - hand)}"
+    state = "closed" if gripper_closed else "open"
+    changes = closed_soon is not None and closed_soon != gripper_closed
+    then = f" then {'closed' if closed_soon else 'open'}" if changes else ""
+    return f"{PHASES[phase]} {noun}; target {xyz}{go}; gripper {state}{then}"
 
 
 def episode_labels(task_name: str, full_state: np.ndarray, target: np.ndarray) -> dict[str, np.ndarray]:
@@ -105,6 +124,7 @@ def episode_labels(task_name: str, full_state: np.ndarray, target: np.ndarray) -
     hand, opening, obj, goal = full_state[:, 0:3], full_state[:, 3], full_state[:, 4:7], full_state[:, 36:39]
     phase = expert_phases(hand, obj)
     closed = opening < GRIPPER_CLOSED_BELOW
+    soon = closed[np.minimum(np.arange(len(closed)) + INTENT_LOOKAHEAD, len(closed) - 1)]
     noun = object_noun(task_name)
     return {
         "label.ee_pos": hand.astype(np.float32),
@@ -116,6 +136,7 @@ def episode_labels(task_name: str, full_state: np.ndarray, target: np.ndarray) -
         "label.target_pos": target.astype(np.float32),
         "label.full_state": full_state.astype(np.float32),
         "label.reasoning": np.asarray(
-            [reasoning_text(p, noun, t, c) for p, t, c in zip(phase, target, closed)], dtype=object
+            [reasoning_text(p, noun, t, c, h, s) for p, t, c, h, s in zip(phase, target, closed, hand, soon)],
+            dtype=object,
         ),
     }

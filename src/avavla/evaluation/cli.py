@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "joint_friction, action_noise, observation_delay)")
     p.add_argument("--fixed-depth", type=int, help="AVA policies: run exactly this many reasoning iterations (no exit gate)")
     p.add_argument("--tau", type=float, help="AVA policies: exit threshold (default: the checkpoint's calibrated tau)")
+    p.add_argument("--truncate-tokens", type=int, help="CoT policies: stop reasoning after this many tokens")
+    p.add_argument("--truncate-ms", type=float,
+                   help="CoT policies: stop reasoning once a control step has run this many ms (matched latency)")
     p.add_argument("--wording", default="canonical", choices=("canonical", "heldout"),
                    help="instructions: each task's canonical one, or its held-out rewordings (never trained on)")
     p.add_argument("--sync", action="store_true", help="run envs in-process (SyncVectorEnv)")
@@ -35,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load_policy(name: str):
-    """A built-in baseline by name, else `AVAPolicy.from_pretrained(name)` on a checkpoint folder."""
+    """A built-in baseline by name, else `AVAPolicy.from_pretrained(name)` on a checkpoint folder (which
+    gives a CoTPolicy for the explicit-CoT baseline's folders)."""
     if name in BUILTIN_POLICIES:
         return BUILTIN_POLICIES[name]()
     from avavla.policy import AVAPolicy  # lazy: torch and the model load only for checkpoints
@@ -54,6 +58,25 @@ def env_overrides(policy, args: argparse.Namespace) -> dict:
     return out
 
 
+def set_budgets(policy, args: argparse.Namespace) -> None:
+    """--fixed-depth / --tau on an AVA-VLA policy, --truncate-* on a CoT policy; each refused on the other."""
+    cot = getattr(policy, "name", None) == "cot"
+    if args.fixed_depth is not None or args.tau is not None:
+        if not hasattr(policy, "set_exit") or cot:
+            raise SystemExit(f"--fixed-depth/--tau need an AVA-VLA checkpoint, not --policy {args.policy}")
+        if args.fixed_depth is not None:  # tau > 1 never exits early: exactly fixed_depth iterations
+            policy.set_exit(tau=2.0, min_steps=args.fixed_depth, max_steps=args.fixed_depth)
+        else:
+            policy.set_exit(tau=args.tau)
+    if args.truncate_tokens is not None or args.truncate_ms is not None:
+        if not cot:
+            raise SystemExit(f"--truncate-tokens/--truncate-ms need a CoT checkpoint, not --policy {args.policy}")
+        try:
+            policy.set_truncate(args.truncate_tokens, args.truncate_ms)
+        except ValueError as e:
+            raise SystemExit(f"avavla eval: {e}") from None
+
+
 def cli_main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     from avavla.envs import EnvConfig
@@ -64,13 +87,7 @@ def cli_main(argv: list[str]) -> int:
         policy = load_policy(args.policy)
     except (ValueError, OSError) as exc:  # a refused checkpoint is a one-line error, as in `avavla train`
         raise SystemExit(f"avavla eval: {exc}") from None
-    if args.fixed_depth is not None or args.tau is not None:
-        if not hasattr(policy, "set_exit"):
-            raise SystemExit(f"--fixed-depth/--tau need an AVA checkpoint, not --policy {args.policy}")
-        if args.fixed_depth is not None:  # tau > 1 never exits early: exactly fixed_depth iterations
-            policy.set_exit(tau=2.0, min_steps=args.fixed_depth, max_steps=args.fixed_depth)
-        else:
-            policy.set_exit(tau=args.tau)
+    set_budgets(policy, args)
     env_cfg = EnvConfig(perturbations=tuple(PerturbationSpec.parse(p) for p in args.perturb),
                         **env_overrides(policy, args))
     info = evaluate(policy, args.suite, args.episodes_per_task, seed=args.seed, n_envs=args.n_envs,

@@ -1,4 +1,4 @@
-"""Cross-attention from one query vector to the observation tokens, with keys/values cached.
+"""Cross-attention from a query vector (or a sequence of them) to the observation tokens, keys/values cached.
 
 o~ is fixed during the K reasoning iterations of a control step, so each attention layer
 projects its keys and values once (`project`) and every iteration only pays for the query
@@ -44,8 +44,13 @@ class CachedCrossAttention(nn.Module):
         return KV(k.transpose(1, 2).contiguous(), v.transpose(1, 2).contiguous())
 
     def forward(self, x: torch.Tensor, kv: KV, bias: torch.Tensor) -> torch.Tensor:
-        """x (B, query_dim) attends to the cached tokens; bias (B, 1, 1, N) is 0 or -inf (padding)."""
+        """x (B, query_dim), or (B, T, query_dim) for a sequence of queries (the CoT decoder), attends to
+        the cached tokens; bias (B, 1, 1, N) is 0 or -inf (padding)."""
         B = x.shape[0]
+        if x.ndim == 3:
+            q = self.q(x).view(B, x.shape[1], self.n_heads, self.head_size).transpose(1, 2)  # (B, nh, T, hs)
+            y = F.scaled_dot_product_attention(q, kv.k, kv.v, attn_mask=bias)  # (B, nh, T, hs)
+            return self.out(y.transpose(1, 2).reshape(B, x.shape[1], -1))
         q = self.q(x).view(B, self.n_heads, 1, self.head_size)  # (B, nh, 1, hs)
         y = F.scaled_dot_product_attention(q, kv.k, kv.v, attn_mask=bias)  # (B, nh, 1, hs)
         return self.out(y.reshape(B, -1))

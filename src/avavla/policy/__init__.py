@@ -1,4 +1,5 @@
+from avavla.policy.cot import CoTPolicy
 from avavla.policy.normalize import Normalizer
-from avavla.policy.policy import AVAPolicy
+from avavla.policy.policy import AVAPolicy, policy_class
 
-__all__ = ["AVAPolicy", "Normalizer"]
+__all__ = ["AVAPolicy", "CoTPolicy", "Normalizer", "policy_class"]

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import importlib
 import json
 import time
 from collections import deque
@@ -24,16 +25,26 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from avavla.config import AVAConfig
+from avavla.config import AVAConfig, policy_name
 from avavla.model.ava import AVAModel, ReasoningContext, ReasoningResult
+from avavla.model.early_exit import OnExit
 from avavla.policy.inputs import (ACTION_MARGIN, LATENT_BOUND, STATE_BOUND, STATE_STD_FLOOR, check_observation, is_batched,
                                   out_of_range_error)
 from avavla.policy.normalize import EPS, Normalizer
 from avavla.utils.io import atomic_dir
+from avavla.utils.names import lookup
 
 CONFIG_NAME, WEIGHTS_NAME, STATS_NAME = "config.json", "model.safetensors", "stats.json"
 PREV_ACTION, PREV_LATENT = "observation.prev_action", "observation.prev_latent"
 NON_FINITE = "the model produced non-finite actions or latents (NaN or inf)"
+# config.json's `policy` field -> the wrapper that loads it (imported when asked for: cot imports this module)
+POLICY_CLASSES = {"ava": "avavla.policy.policy:AVAPolicy", "cot": "avavla.policy.cot:CoTPolicy"}
+
+
+def policy_class(config: AVAConfig) -> type[AVAPolicy]:
+    """The wrapper class a model config builds: AVAPolicy, or CoTPolicy for a CoTConfig."""
+    module, name = lookup("policy", policy_name(config), POLICY_CLASSES).split(":")
+    return getattr(importlib.import_module(module), name)
 
 
 def non_finite_rows(actions: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
@@ -42,12 +53,17 @@ def non_finite_rows(actions: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
 
 
 class AVAPolicy(nn.Module):
-    name = "ava"
+    name = "ava"  # = policy_name(config) of the configs this class builds
+    config_class, model_class = AVAConfig, AVAModel
+    reasoning_unit = "iterations"  # what `reasoning_steps` counts (usage_summary's key)
 
     def __init__(self, config: AVAConfig | None = None, stats: dict | None = None):
         super().__init__()
-        self.config = config or AVAConfig()
-        self.model = AVAModel(self.config)
+        self.config = config or self.config_class()
+        if policy_name(self.config) != self.name:
+            raise ValueError(f"a {policy_name(self.config)!r} config builds {policy_class(self.config).__name__}, "
+                             f"not {type(self).__name__}")
+        self.model = self.model_class(self.config)
         self.normalizer = Normalizer(self.config, stats)
         self.to(device=self.config.device, dtype=getattr(torch, self.config.dtype))
         self.normalizer.float()  # stats stay float32 whatever the parameter dtype
@@ -59,6 +75,11 @@ class AVAPolicy(nn.Module):
     @property
     def device(self) -> torch.device:
         return self.normalizer.state_mean.device
+
+    @classmethod
+    def for_dataset(cls, config: AVAConfig, stats: dict | None, dataset) -> AVAPolicy:
+        """A fresh policy to train on `dataset` (Stage 1); CoTPolicy builds its vocabulary from it."""
+        return cls(config, stats)
 
     # ------------------------------------------------------------------ episode state
     def reset(self) -> None:
@@ -147,7 +168,7 @@ class AVAPolicy(nn.Module):
         images = [img.to(dev, non_blocking=True) for img in obs["images"]]
         raw_state = obs["state"].to(dev)
         self._check_state(raw_state)  # here, not only in infer: a training batch with bad values fails too
-        state = self.normalizer.state(raw_state).to(self.model.init[0].weight.dtype)
+        state = self.normalizer.state(raw_state).to(self.model.encoder.state_mlp[0].weight.dtype)
         history = self._history_vector(obs, state.shape[0], carried)
         history = None if history is None else history.to(state.dtype)
         return self.model.context(self.model.encoder(images, state, obs["tasks"], history))
@@ -161,15 +182,12 @@ class AVAPolicy(nn.Module):
         smoothness_weight = lambda2 is Stage 2 (latent warmup). With deep supervision the action
         loss averages over every iteration's latent, so any exit depth gives a trained action.
         """
-        obs = check_observation(batch, self.config, batched=True)
-        target = self._action_target(batch)
-        is_pad = batch.get("action_is_pad")
-        is_pad = torch.zeros(target.shape[:2], dtype=torch.bool) if is_pad is None else torch.as_tensor(is_pad)
+        obs, target, is_pad = self._supervised_inputs(batch)
         with self._autocast():
             ctx = self.encode(obs, carried=False)
             z0, steps = self.model.unroll(ctx, n_steps or self.config.train_steps, u_mode)
             latents = [s.z for s in steps] if self.config.deep_supervision else [steps[-1].z]
-            per_depth = torch.stack([self.model.action_head.loss(self.model.act(z, ctx), target, is_pad.to(self.device))
+            per_depth = torch.stack([self.model.action_head.loss(self.model.act(z, ctx), target, is_pad)
                                      for z in latents])  # (K, B)
             action_loss = per_depth.mean()
             # mean over latent units, not the sum: summed over 128 dims with lambda2 = 0.1 it started at
@@ -179,6 +197,14 @@ class AVAPolicy(nn.Module):
         logs = {"loss": loss.item(), "action_loss": action_loss.item(), "final_depth_loss": per_depth[-1].mean().item(),
                 "smoothness": smooth.item()}
         return loss, logs
+
+    def _supervised_inputs(self, batch: dict) -> tuple[dict, torch.Tensor, torch.Tensor]:
+        """A training batch's validated observation, normalised action target (B, H, A) and pad mask (B, H)."""
+        obs = check_observation(batch, self.config, batched=True)
+        target = self._action_target(batch)
+        is_pad = batch.get("action_is_pad")
+        is_pad = torch.zeros(target.shape[:2], dtype=torch.bool) if is_pad is None else torch.as_tensor(is_pad)
+        return obs, target, is_pad.to(self.device)
 
     def _action_target(self, batch: dict) -> torch.Tensor:
         """Normalised action chunk (B, H, A) from batch['action']."""
@@ -198,14 +224,20 @@ class AVAPolicy(nn.Module):
     def reason(self, obs: dict, exit_at: torch.Tensor | None = None, dynamic: bool = True
                ) -> tuple[ReasoningContext, ReasoningResult, dict]:
         """Encode and run the early-exit loop on a validated observation; returns timings (ms) too."""
+        return self._timed_reasoning(obs, lambda ctx, started: self.model.reason(
+            ctx, self.tau, self.min_steps, self.max_steps, dynamic=dynamic, exit_at=exit_at,
+            donate=True))  # ctx was encoded for this call
+
+    def _timed_reasoning(self, obs: dict, run) -> tuple:
+        """encode(obs), then run(ctx, started) with started the step's time.perf_counter() start: (ctx, result,
+        {"encode_ms", "reason_ms"}), each stage synchronised on CUDA so that its time is its own."""
         sync = torch.cuda.synchronize if self.device.type == "cuda" else (lambda: None)
         t0 = time.perf_counter()
         with self._autocast():
             ctx = self.encode(obs, carried=True)
             sync()
             t1 = time.perf_counter()
-            result = self.model.reason(ctx, self.tau, self.min_steps, self.max_steps, dynamic=dynamic, exit_at=exit_at,
-                                       donate=True)  # ctx was encoded for this call
+            result = run(ctx, t0)
             sync()
         t2 = time.perf_counter()
         return ctx, result, {"encode_ms": 1e3 * (t1 - t0), "reason_ms": 1e3 * (t2 - t1)}
@@ -228,17 +260,31 @@ class AVAPolicy(nn.Module):
                                f"and the carried history is unchanged (corrupt weights? from_pretrained checks them)")
         # h_{t-1} for the next control step: the last action the caller executes, and z_final
         self._history = {PREV_ACTION: chunk[:, n_executed - 1].cpu(), PREV_LATENT: result.z.float().cpu()}
-        self.last_info = {"reasoning_steps": result.steps.cpu(), "exit_scores": result.exit_scores.cpu(), "timing": timing}
+        self.last_info = {**self._result_info(result), "timing": timing}
         self.usage["control_steps"] += int(result.steps.numel())
         self.usage["reasoning_iterations"] += int(result.steps.sum())
         self.usage["infer_ms"] += timing["infer_ms"]
         self.usage["calls"] += 1
         return chunk
 
+    def _result_info(self, result: ReasoningResult) -> dict:
+        """What last_info keeps of a reasoning result (per sample, on the CPU)."""
+        return {"reasoning_steps": result.steps.cpu(), "exit_scores": result.exit_scores.cpu()}
+
+    def _diagnostics(self, info: dict) -> dict:
+        """infer()'s per-sample fields beside the actions, from last_info."""
+        return {"reasoning_steps": info["reasoning_steps"].numpy(),
+                "exit_scores": info["exit_scores"].numpy().astype(np.float32)}
+
+    def reason_encoded(self, ctx: ReasoningContext, on_exit: OnExit, started: float) -> None:
+        """The reasoning stage on an encoded batch (the server's batcher), each sample answered through
+        on_exit as it exits; `started` (time.perf_counter()) is when the batch's step began."""
+        self.model.reason(ctx, self.tau, self.min_steps, self.max_steps, dynamic=True, on_exit=on_exit, donate=True)
+
     def usage_summary(self) -> dict:
-        """Mean reasoning iterations per control step and mean inference time since the last reset_usage()."""
+        """Mean reasoning iterations (CoT: tokens) per control step and mean inference time since reset_usage()."""
         u = self.usage
-        return {"mean_reasoning_iterations": u["reasoning_iterations"] / max(1, u["control_steps"]),
+        return {f"mean_reasoning_{self.reasoning_unit}": u["reasoning_iterations"] / max(1, u["control_steps"]),
                 "mean_infer_ms": u["infer_ms"] / max(1, u["calls"]), "control_steps": u["control_steps"]}
 
     def reset_usage(self) -> None:
@@ -272,7 +318,8 @@ class AVAPolicy(nn.Module):
     def infer(self, obs: dict) -> dict:
         """Numpy in, numpy out (openpi's BasePolicy.infer); one observation or a batch.
 
-        Returns actions (chunk, A) or (B, chunk, A), reasoning_steps, exit_scores and timing (ms).
+        Returns actions (chunk, A) or (B, chunk, A), reasoning_steps, exit_scores and timing (ms)
+        (CoTPolicy: the reasoning text and token counts in place of the exit scores).
         The next call's history assumes the caller executed the first `n_action_steps` actions; a
         client that executes another number passes "observation.prev_action" itself. Inputs far outside
         the stats' range raise ValueError; a non-finite answer raises RuntimeError and changes nothing.
@@ -280,9 +327,7 @@ class AVAPolicy(nn.Module):
         batched = is_batched(obs, self.config)
         chunk = self._predict(check_observation(obs, self.config, batched=batched), self.config.n_action_steps)
         info = self.last_info
-        out = {"actions": chunk.cpu().numpy().astype(np.float32),
-               "reasoning_steps": info["reasoning_steps"].numpy(),
-               "exit_scores": info["exit_scores"].numpy().astype(np.float32)}
+        out = {"actions": chunk.cpu().numpy().astype(np.float32), **self._diagnostics(info)}
         if not batched:
             out = {k: v[0] for k, v in out.items()}
         out["timing"] = dict(info["timing"])
@@ -299,7 +344,7 @@ class AVAPolicy(nn.Module):
         with atomic_dir(directory) as tmp:
             self.config.save(tmp / CONFIG_NAME)
             state = {k: v.detach().cpu().contiguous() for k, v in self.state_dict().items()}
-            save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "avavla": "AVAPolicy"})
+            save_file(state, str(tmp / WEIGHTS_NAME), metadata={"format": "pt", "avavla": type(self).__name__})
             stats = {**self.normalizer.to_stats(), WEIGHTS_NAME: _file_digest(tmp / WEIGHTS_NAME)}
             (tmp / STATS_NAME).write_text(json.dumps(stats, indent=2) + "\n")
         return directory
@@ -307,6 +352,9 @@ class AVAPolicy(nn.Module):
     @classmethod
     def from_pretrained(cls, directory: str | Path, **overrides) -> AVAPolicy:
         """Load a folder written by save_pretrained; overrides replace config fields (e.g. device="cuda").
+
+        AVAPolicy.from_pretrained loads every policy: config.json's `policy` field picks the class (a
+        CoT baseline's folder gives a CoTPolicy); a subclass refuses another policy's folder.
 
         Refuses, naming the file and field: a config.json that is not valid JSON or has fields of the
         wrong type or absurd size, weights whose sha256 differs from stats.json's, a truncated or
@@ -316,11 +364,16 @@ class AVAPolicy(nn.Module):
         directory = Path(directory)
         for name in (CONFIG_NAME, WEIGHTS_NAME):
             if not (directory / name).is_file():
-                raise ValueError(f"{directory}: missing {name}; expected a folder written by AVAPolicy.save_pretrained")
+                raise ValueError(f"{directory}: missing {name}; expected a folder written by "
+                                 f"{cls.__name__}.save_pretrained")
         config = _load_config(directory / CONFIG_NAME).with_overrides(overrides)
         digest = _check_stats_json(directory / STATS_NAME)
         state = _load_weights(directory / WEIGHTS_NAME, digest, directory / STATS_NAME)
-        policy = cls(config)
+        target = policy_class(config)
+        if not issubclass(target, cls):
+            raise ValueError(f"{directory / CONFIG_NAME}: a {policy_name(config)!r} policy ({target.__name__}); "
+                             f"load it with {target.__name__}.from_pretrained or AVAPolicy.from_pretrained")
+        policy = target(config)
         try:
             missing, unexpected = policy.load_state_dict(state, strict=False)
         except RuntimeError as e:  # shape mismatches

@@ -241,5 +241,4 @@ class DynamicBatcher:
                                       "batch_size": len(batch)}})
 
         with policy._autocast():
-            policy.model.reason(ctx, policy.tau, policy.min_steps, policy.max_steps, dynamic=True, on_exit=on_exit,
-                                donate=True)
+            policy.reason_encoded(ctx, on_exit, t0)  # AVA-VLA: the early-exit loop; CoT: the whole batch at once

@@ -11,10 +11,12 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from avavla.config import AVAConfig
+from avavla.config import AVAConfig, config_class, config_for_policy, policy_name
 from avavla.utils.names import lookup, unknown_name_error
 
 STAGES = ("bc", "warmup", "ppo", "calibrate")
+# the stages each policy has: warmup, PPO and calibration act on AVA-VLA's latent loop and exit gate
+POLICY_STAGES = {"ava": STAGES, "cot": ("bc",)}
 
 
 @dataclass
@@ -174,7 +176,18 @@ class TrainConfig:
         if not isinstance(data, dict):
             raise ValueError(f"a training config must be a JSON object; got {type(data).__name__}")
         cfg = cls.preset_config(data.get("preset", "small"))
+        model = data.get("model")
+        if isinstance(model, dict) and "policy" in model:  # the CoT fields exist once the model is a CoTConfig
+            cfg = cfg.with_policy(model["policy"])
         return cfg.override({k: v for k, v in _flatten(data).items()})
+
+    def with_policy(self, name: str) -> TrainConfig:
+        """The same run for policy `name` ("ava" or "cot"), on the same encoder and action head."""
+        return dataclasses.replace(self, model=config_for_policy(self.model, name))
+
+    @property
+    def policy(self) -> str:
+        return policy_name(self.model)
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
@@ -232,8 +245,8 @@ def _coerce(value, current, key: str):
 
 
 def _build(data: dict) -> TrainConfig:
-    sections = {"model": AVAConfig, "data": DataConfig, "bc": SupervisedConfig, "warmup": SupervisedConfig,
-                "ppo": PPOConfig, "calibrate": CalibrateConfig}
+    sections = {"model": config_class(data["model"]), "data": DataConfig, "bc": SupervisedConfig,
+                "warmup": SupervisedConfig, "ppo": PPOConfig, "calibrate": CalibrateConfig}
     kwargs = {k: (cls(**data[k]) if k != "calibrate" else cls(**{**data[k], "taus": tuple(data[k]["taus"])}))
               for k, cls in sections.items()}
     return TrainConfig(**kwargs, **{k: v for k, v in data.items() if k not in sections})

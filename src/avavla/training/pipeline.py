@@ -9,8 +9,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from avavla.policy import AVAPolicy
-from avavla.training.config import STAGES, TrainConfig
+from avavla.policy import AVAPolicy, policy_class
+from avavla.training.config import POLICY_STAGES, STAGES, TrainConfig
 from avavla.training.run import (
     JsonlLogger,
     StageRun,
@@ -22,13 +22,22 @@ from avavla.training.supervised import batches, run_supervised
 from avavla.utils.names import lookup
 
 
-def resolve_stages(stage: str) -> list[str]:
+def resolve_stages(stage: str, policy: str = "ava") -> list[str]:
+    """--stage (a name, a comma list or "all": every stage `policy` has) -> the stages in pipeline order."""
     if stage == "all":
-        return list(STAGES)
+        return list(POLICY_STAGES[policy])
     names = stage.split(",")
     for name in names:
         lookup("stage", name, dict.fromkeys((*STAGES, "all")))
+    check_stages(policy, names)
     return [s for s in STAGES if s in names]
+
+
+def check_stages(policy: str, stages: list[str]) -> None:
+    other = [s for s in stages if s not in POLICY_STAGES[policy]]
+    if other:
+        raise ValueError(f"policy {policy!r} trains in stage(s) {list(POLICY_STAGES[policy])} only; {other} act on "
+                         f"AVA-VLA's latent reasoning loop and exit gate, which it does not have (run --stage bc)")
 
 
 def _dataset_root(cfg: TrainConfig) -> Path:
@@ -50,11 +59,12 @@ def _datasets(cfg: TrainConfig):
     return DemoDataset(root, episodes=train_eps, **kw), (DemoDataset(root, episodes=val_eps, **kw) if val_eps else None)
 
 
-def _initial_policy(cfg: TrainConfig, stage: str, out: Path, device: str) -> AVAPolicy:
+def _initial_policy(cfg: TrainConfig, stage: str, out: Path, device: str, data) -> AVAPolicy:
     if stage == "bc":
         from avavla.data import load_stats
 
-        return AVAPolicy(cfg.model.with_overrides({"device": device}), stats=load_stats(_dataset_root(cfg)))
+        model = cfg.model.with_overrides({"device": device})
+        return policy_class(model).for_dataset(model, load_stats(_dataset_root(cfg)), data()[0])
     previous = STAGES[STAGES.index(stage) - 1]
     path = out / previous / "policy"
     if not (path / "model.safetensors").exists():
@@ -85,6 +95,7 @@ def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, d
 def train(cfg: TrainConfig, stages: list[str], resume: bool = False, show_progress: bool = True,
           tensorboard: bool = False, wandb_project: str | None = None) -> dict:
     """Run `stages` (in pipeline order) into cfg.out_dir; returns {stage: metrics}."""
+    check_stages(cfg.policy, stages)
     d = init_distributed(cfg.model.device)
     device = rank_device(cfg.model.device, d)
     out = Path(cfg.out_dir)
@@ -110,11 +121,12 @@ def train(cfg: TrainConfig, stages: list[str], resume: bool = False, show_progre
         if status and status["done"]:
             policy, results[stage] = run.load_policy(), {"skipped": "done", **status.get("metrics", {})}
             continue
+        logger.rewind(stage, status["step"] if status else None)  # a killed run's lines past its checkpoint
         seed_everything(cfg.seed + STAGES.index(stage))  # same init on every rank; DDP also broadcasts
         if status:
             policy = run.load_policy()
         elif policy is None or stage == "bc":
-            policy = _initial_policy(cfg, stage, out, device)
+            policy = _initial_policy(cfg, stage, out, device, data)
         results[stage] = _run_stage(stage, policy, cfg, run, data)
     if d.is_main:
         (out / "train_summary.json").write_text(json.dumps(results, indent=2, default=str) + "\n")

@@ -20,10 +20,11 @@ from avavla.training.augment import augment_batch
 from avavla.training.config import SupervisedConfig
 from avavla.training.run import StageRun, clip_and_step
 
-# which parts of AVAModel each stage trains
+# which parts of the model each (policy, stage) trains: AVAModel's, and CoTModel's (model/cot.py)
 TRAINABLE = {
-    "bc": ("encoder", "init", "transition", "action_head"),
-    "warmup": ("init", "reasoning_policy", "transition"),
+    ("ava", "bc"): ("encoder", "init", "transition", "action_head"),
+    ("ava", "warmup"): ("init", "reasoning_policy", "transition"),
+    ("cot", "bc"): ("encoder", "decoder", "action_head"),
 }
 
 
@@ -63,7 +64,7 @@ def cosine_schedule(optimizer: torch.optim.Optimizer, cfg: SupervisedConfig) -> 
 
 def trainable_parameters(policy: AVAPolicy, stage: str) -> list[torch.nn.Parameter]:
     """Freeze everything but the stage's parts; returns the parameters left trainable."""
-    keep = TRAINABLE[stage]
+    keep = TRAINABLE[(policy.name, stage)]
     for name, module in policy.model.named_children():
         for p in module.parameters():
             p.requires_grad_(name in keep)
