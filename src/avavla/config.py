@@ -38,24 +38,26 @@ SIZE_LIMITS = {"image_size": 4096, "state_dim": 4096, "action_dim": 4096, "chunk
 
 @dataclass
 class AVAConfig:
+    """The AVA-VLA model: encoder psi, latent reasoning (pi_phi, f_theta, g_omega), action head and critic."""
+
     # --- observation / action interface
-    # camera names; images arrive as observation.images.<cam>. corner2 alone gives no depth: adding the
-    # wrist-mounted behindGripper view took MT10 BC from 69% to 85% (push 0 -> 100%, docs/results.md)
-    cameras: tuple[str, ...] = ("corner2", "behindGripper")
+    # corner2 alone gives no depth: adding the wrist-mounted behindGripper view took MT10 BC from 69%
+    # to 85% (push 0 -> 100%, docs/results.md)
+    cameras: tuple[str, ...] = ("corner2", "behindGripper")  # camera names; images arrive as observation.images.<cam>
     image_size: int = 64  # square image side the encoder expects (uint8 HxWx3 input)
     state_dim: int = 4  # proprioception size (Meta-World: hand xyz + gripper)
     action_dim: int = 4  # env action size
     chunk_size: int = 8  # actions predicted per control step (action chunk H)
     n_action_steps: int = 4  # actions of a chunk executed before re-planning (select_action queue)
-    # ACT's temporal ensembling in select_action: re-plan every step and execute the average of every
-    # chunk's prediction for this step, weighted exp(-m * i) with i = 0 the oldest; m here, 0 = off
-    temporal_ensemble: float = 0.0
-    # h_{t-1} parts that enter the encoder ("action", "latent"). Empty by default: the previous expert
-    # action explains 93-100% of the next one's variance, so a policy fed it copies itself (issue 8)
-    history: tuple[str, ...] = ()
+    # ACT's temporal ensembling: re-plan every step and execute the average of every chunk's
+    # prediction for this step, weighted exp(-m * i) with i = 0 the oldest
+    temporal_ensemble: float = 0.0  # ACT's temporal ensembling weight m in select_action (0: off)
+    # Empty by default: the previous expert action explains 93-100% of the next one's variance, so a
+    # policy fed it copies itself (issue 8)
+    history: tuple[str, ...] = ()  # h_{t-1} parts that enter the encoder: "action", "latent" (none by default)
 
     # --- multimodal encoder psi
-    vision_backbone: str = "cnn"  # backbone registry name (see avavla.model.backbones)
+    vision_backbone: str = "cnn"  # backbone registry name: cnn, hf-siglip, hf-dinov2, hf-siglip-dinov2
     vision_path: str | None = None  # local folder of pretrained weights for hf-* backbones
     text_backbone: str = "builtin"  # "builtin" hashing tokenizer + embedding, or "hf-text"
     text_path: str | None = None  # local folder of a transformers text encoder for "hf-text"
@@ -64,7 +66,7 @@ class AVAConfig:
     cnn_channels: tuple[int, ...] = (32, 64, 64, 128)  # conv widths of the built-in CNN
     vision_tokens_side: int = 4  # the CNN feature map is pooled to side x side tokens per camera
     vision_pos: str = "learned"  # "learned": an embedding per (camera, token position); "none": order-invariant
-    readout: str = "flatten"  # pooled o~ for init/head/critic: "flatten" (position-indexed linear read) or "mean"
+    readout: str = "flatten"  # pooled o~ for init/head/critic: "flatten" (position-indexed) or "mean"
     vocab_size: int = 4096  # hash buckets of the built-in word tokenizer
     max_text_tokens: int = 16  # instruction tokens kept (longer instructions are truncated)
     text_layers: int = 1  # transformer layers of the built-in instruction encoder
@@ -76,8 +78,8 @@ class AVAConfig:
     reasoning_heads: int = 4  # attention heads of pi_phi (paper: 8)
     reasoning_width: int = 128  # pi_phi hidden width (paper: 512)
     log_std_init: float = -1.0  # initial log sigma of pi_phi (std ~0.37)
-    log_std_min: float = -5.0  # clamp of pi_phi's log sigma, keeps log-probs finite
-    log_std_max: float = 1.0
+    log_std_min: float = -5.0  # lower clamp of pi_phi's log sigma, keeps log-probs finite
+    log_std_max: float = 1.0  # upper clamp of pi_phi's log sigma
     gate_hidden: int = 128  # exit gate MLP width
     tau: float = 0.55  # exit threshold: stop when g_omega(z) > tau (paper sec. 3.5)
     min_steps: int = 1  # reasoning iterations always run before the gate may exit

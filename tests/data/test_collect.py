@@ -80,6 +80,24 @@ def test_changed_settings_restart_cleanly(tmp_path, monkeypatch):
     assert load_meta(tmp_path / "ds").info["collection"]["config"]["seed"] == 7
 
 
+def test_a_dataset_made_with_other_settings_is_an_error_not_done(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(collect_mod, "run_slot", FakeExpert())
+    collect(_cfg(tmp_path, cameras=("corner2", "topview")))
+    again = FakeExpert()
+    monkeypatch.setattr(collect_mod, "run_slot", again)
+    collect(_cfg(tmp_path, cameras=("topview",)))  # a subset of its cameras: the same dataset, nothing to do
+    assert again.calls == [] and "complete dataset already there" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"suite 'reach,push' \(2 tasks\) there, 'reach' \(1 tasks\) asked; "
+                                         r"cameras \['corner2', 'topview'\] there, \['behindGripper'\] asked are not; "
+                                         r"image size 16 there, 32 asked"):
+        collect(_cfg(tmp_path, suite="reach", cameras=("corner2", "behindGripper"), image_size=32))
+    argv = ["--suite", "reach,push", "--out", str(tmp_path / "ds"), "--image-size", "16", "--cameras", "corner2",
+            "--workers", "0", "--episodes-per-task", "5"]
+    with pytest.raises(SystemExit, match="^avavla collect: .*3 episodes per task there, 5 asked") as exit_:
+        collect_mod.cli_main(argv)
+    assert exit_.value.code != 0 and again.calls == []
+
+
 def test_failed_slots_dropped_and_counted(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(collect_mod, "run_slot", FakeExpert(fail={("reach-v3", 1)}))
     collect(_cfg(tmp_path))

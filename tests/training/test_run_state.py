@@ -132,3 +132,31 @@ def test_rewind_drops_a_killed_runs_lines_past_the_checkpoint(tmp_path):
     assert logger.rewind("warmup", 10) == 0
     assert logger.rewind("warmup", None) == 2  # a stage started afresh keeps none of its old lines
     assert JsonlLogger(tmp_path / "log.jsonl", enabled=False).rewind("bc", None) == 0  # ranks other than 0
+
+
+# ---- exploding losses (issue 13) --------------------------------------------------------------
+
+def test_loss_watch_flags_non_finite_and_hundredfold_losses():
+    from avavla.training.run import LossWatch
+
+    watch = LossWatch()
+    for value in (0.1, 0.12, 0.09, 0.11):
+        assert watch.check({"loss": value, "grad_norm": 1e9, "lr": 1e-3}) == {}  # only losses are watched
+    assert watch.check({"loss": 5.0}) == {}  # 45x its running median: a bump, not an explosion
+    flagged = watch.check({"loss": 20.0, "smoothness": float("nan"), "losses/value_loss": 1.0})
+    assert flagged == {"loss": "loss=20 is 182x its running median 0.11", "smoothness": "smoothness=nan"}
+
+
+def test_an_exploding_loss_warns_in_the_log_and_the_progress_bar(tmp_path):
+    run = StageRun("warmup", tmp_path, JsonlLogger(tmp_path / "log.jsonl", enabled=True), show_progress=True)
+    with run.progress(10) as bar:
+        for step, smoothness in enumerate((2.0, 1.5, 2.5, 2.0, 4e6), 1):
+            bar.set_postfix(loss="0.1")
+            if step < 5:
+                run.log(step, {"loss": 0.1, "smoothness": smoothness})
+            else:
+                with pytest.warns(UserWarning, match="stage 'warmup' step 5: smoothness=4e\\+06 is 2000000x"):
+                    run.log(step, {"loss": 0.1, "smoothness": smoothness})
+        assert "loss=0.1 WARNING smoothness=4e+06" in bar.postfix
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r.get("warning") for r in rows] == [None] * 4 + ["smoothness=4e+06 is 2000000x its running median 2"]

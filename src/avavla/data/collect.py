@@ -163,6 +163,10 @@ def prepare_workdir(cfg: CollectConfig) -> Path | None:
         if not (out / "meta" / "info.json").is_file():
             raise FileExistsError(f"{out} exists but is not a dataset (no meta/info.json); remove it or pick another --out")
         if not cfg.overwrite:
+            differ = dataset_differences(out, cfg)
+            if differ:
+                raise ValueError(f"{out} holds a dataset made with other settings: {'; '.join(differ)}. "
+                                 f"Use --overwrite to replace it, or another --out")
             return None
         shutil.rmtree(out)
     if work.exists() and _read_resume_key(work) != cfg.resume_key():
@@ -173,6 +177,30 @@ def prepare_workdir(cfg: CollectConfig) -> Path | None:
     for partial in work.glob("shards/*/*.partial*"):  # files a killed worker was writing
         partial.unlink()
     return work
+
+
+def dataset_differences(out: Path, cfg: CollectConfig) -> list[str]:
+    """How the complete dataset at `out` differs from what `cfg` asks for; empty when it is that dataset.
+    Extra cameras in it are no difference: training reads the cameras its config names."""
+    from avavla.data.dataset import image_hw
+    from avavla.data.features import camera_of, is_image
+
+    info = json.loads((out / "meta" / "info.json").read_text())
+    made = info.get("collection", {}).get("config", {})
+    images = {camera_of(k): f for k, f in info.get("features", {}).items() if is_image(f)}
+    differ = []
+    if made.get("tasks") is not None and list(made["tasks"]) != list(cfg.tasks):
+        differ.append(f"suite {made.get('suite')!r} ({len(made['tasks'])} tasks) there, {cfg.suite!r} "
+                      f"({len(cfg.tasks)} tasks) asked")
+    missing = [c for c in cfg.cameras if c not in images]
+    if missing:
+        differ.append(f"cameras {sorted(images)} there, {missing} asked are not")
+    sizes = sorted({image_hw(images[c])[0] for c in cfg.cameras if c in images})
+    if sizes and sizes != [cfg.image_size]:
+        differ.append(f"image size {sizes[0] if len(sizes) == 1 else sizes} there, {cfg.image_size} asked")
+    if made.get("episodes_per_task", cfg.episodes_per_task) != cfg.episodes_per_task:
+        differ.append(f"{made['episodes_per_task']} episodes per task there, {cfg.episodes_per_task} asked")
+    return differ
 
 
 def _read_resume_key(work: Path) -> dict | None:
@@ -316,8 +344,10 @@ def parse_args(argv: list[str]) -> CollectConfig:
 
 
 def cli_main(argv: list[str]) -> int:
-    cfg = parse_args(argv)
-    collect(cfg)
+    try:
+        collect(parse_args(argv))
+    except (ValueError, FileExistsError) as e:  # bad settings, or an --out that holds something else
+        raise SystemExit(f"avavla collect: {e}") from None
     return 0
 
 

@@ -39,6 +39,27 @@ def image_hw(feature: dict) -> tuple[int, int]:
     return int(shape[0]), int(shape[1])
 
 
+def check_features(meta: layout.DatasetMeta, cameras: Sequence[str] | None = None,
+                   image_size: tuple[int, int] | int | None = None, state_dim: int | None = None,
+                   action_dim: int | None = None) -> list[str]:
+    """The cameras a DemoDataset reads (every one when None), once the features it needs are there with
+    these sizes; else a ValueError naming the file and field. Reads the metadata only, no frame."""
+    available = [camera_of(k) for k, f in meta.features.items() if is_image(f)]
+    cameras = list(available if cameras is None else cameras)
+    if not cameras:
+        raise layout.dataset_error(meta.root / layout.INFO_PATH, "features", "no image features",
+                                   "at least one observation.images.<cam>")
+    size = (image_size, image_size) if isinstance(image_size, int) else image_size
+    for cam in cameras:
+        feat = layout.check_feature(meta, image_key(cam), ("image", "video"))
+        if size is not None and image_hw(feat) != tuple(size):
+            raise layout.dataset_error(meta.root / layout.INFO_PATH, f"features.{image_key(cam)}.shape",
+                                       feat["shape"], f"height, width = {tuple(size)}")
+    layout.check_feature(meta, STATE_KEY, ("float32", "float64"), None if state_dim is None else [state_dim])
+    layout.check_feature(meta, ACTION_KEY, ("float32", "float64"), None if action_dim is None else [action_dim])
+    return cameras
+
+
 class DemoDataset(torch.utils.data.Dataset):
     """Demonstrations in LeRobot v3 layout, one sample per frame with the next `chunk_size` actions.
 
@@ -66,27 +87,13 @@ class DemoDataset(torch.utils.data.Dataset):
         self.meta = layout.load_meta(root)
         self.chunk_size = chunk_size
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
-        self.cameras = self._check_cameras(cameras, image_size)
-        layout.check_feature(self.meta, STATE_KEY, ("float32", "float64"), None if state_dim is None else [state_dim])
-        layout.check_feature(self.meta, ACTION_KEY, ("float32", "float64"), None if action_dim is None else [action_dim])
+        self.cameras = check_features(self.meta, cameras, image_size, state_dim, action_dim)
         self.episodes = self._check_episodes(episodes)
         self.keys = self._value_keys(labels)
         self.arrays = self._load_frames()
         self._episode_bounds()
 
     # ---- construction ----------------------------------------------------------------------
-
-    def _check_cameras(self, cameras, image_size) -> list[str]:
-        available = [camera_of(k) for k, f in self.meta.features.items() if is_image(f)]
-        cameras = list(available if cameras is None else cameras)
-        if not cameras:
-            raise layout.dataset_error(self.meta.root / layout.INFO_PATH, "features", "no image features", "at least one observation.images.<cam>")
-        size = (image_size, image_size) if isinstance(image_size, int) else image_size
-        for cam in cameras:
-            feat = layout.check_feature(self.meta, image_key(cam), ("image", "video"))
-            if size is not None and image_hw(feat) != tuple(size):
-                raise layout.dataset_error(self.meta.root / layout.INFO_PATH, f"features.{image_key(cam)}.shape", feat["shape"], f"height, width = {tuple(size)}")
-        return cameras
 
     def _check_episodes(self, episodes) -> np.ndarray:
         known = self.meta.episodes["episode_index"]

@@ -1,9 +1,15 @@
-"""`avavla train`: run one stage or all four, with presets, a config file and --set overrides.
+"""`avavla train`: run one stage or all four; every config field is a flag (tyro), with its default and doc.
 
-    avavla train --stage all --set data.root=data/mt10 --out runs/mt10
-    avavla train --policy cot --set data.root=data/mt10 --out runs/mt10_cot   # the explicit-CoT baseline (BC)
-    avavla train --stage ppo --out runs/mt10 --resume            # continue after a kill
-    torchrun --nproc-per-node 2 -m avavla.cli train --stage bc  # DDP (gloo on CPU, nccl on CUDA)
+    avavla train --stage all --config configs/mt10.json           # a config file by path
+    avavla train --preset tiny --bc.steps 200 --model.cameras corner2 --out runs/t
+    avavla train --set bc.steps=200 --set 'model.cameras=["corner2"]'  # the compact form: JSON values
+    avavla train --config configs/mt10.json --print-config        # the resolved config (train_config.json)
+    avavla train --policy cot --config configs/mt10.json --out runs/mt10_cot  # the explicit-CoT baseline (BC)
+    avavla train --stage ppo --out runs/mt10 --resume             # continue after a kill
+    torchrun --nproc-per-node 2 -m avavla.cli train --stage bc    # DDP (gloo on CPU, nccl on CUDA)
+
+The defaults `--help` shows are those of --config, --preset, --policy and --set, which are read
+first; the field flags apply on top of them.
 """
 
 from __future__ import annotations
@@ -11,9 +17,33 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import tyro
 
 from avavla.training.config import TrainConfig
 from avavla.training.pipeline import resolve_stages, train
+
+Flag = Annotated[bool, tyro.conf.FlagCreatePairsOff]  # --resume alone, no --no-resume
+
+
+@dataclass
+class TrainCommand:
+    """Train AVA-VLA: BC -> latent warmup -> PPO -> exit-gate calibration (or the CoT baseline's BC)."""
+
+    cfg: Annotated[TrainConfig, tyro.conf.arg(name="")] = field(default_factory=TrainConfig)
+    stage: str = "all"  # bc | warmup | ppo | calibrate | all, or a comma list
+    config: str | None = None  # a JSON config file (configs/mt10.json, a run's train_config.json) over its preset
+    policy: str | None = None  # ava (AVA-VLA, the default) | cot (the explicit chain-of-thought baseline, stage bc)
+    set: Annotated[tuple[str, ...], tyro.conf.UseAppendAction, tyro.conf.arg(metavar="KEY=VALUE")] = ()
+    """compact override, repeatable: --set bc.steps=200 --set 'model.cameras=["corner2"]' (JSON values)"""
+    resume: Flag = False  # continue the stages' checkpoints in --out
+    print_config: Flag = False  # print the resolved config as JSON (what train_config.json will hold) and exit
+    progress: bool = True  # progress bars
+    tensorboard: Flag = False  # mirror log.jsonl to TensorBoard (pip install 'avavla[tensorboard]')
+    wandb: str | None = None  # mirror log.jsonl to this Weights & Biases project (pip install 'avavla[wandb]')
 
 
 def parse_sets(items: list[str]) -> dict[str, str]:
@@ -26,34 +56,49 @@ def parse_sets(items: list[str]) -> dict[str, str]:
     return out
 
 
-def build_config(args) -> TrainConfig:
-    cfg = TrainConfig.load(args.config) if args.config else TrainConfig.preset_config(args.preset)
-    if args.policy:
-        cfg = cfg.with_policy(args.policy)
-    sets = parse_sets(args.set)
-    if args.out:
-        sets["out_dir"] = args.out
-    return cfg.override(sets)
+def base_config(config: str | None, preset: str | None, policy: str | None, sets: list[str]) -> TrainConfig:
+    """The config the field flags apply to: a file over its preset (or --preset), or a preset; then --set."""
+    if config:
+        try:
+            data = json.loads(Path(config).read_text())
+        except OSError as e:
+            raise ValueError(f"--config {config}: {e.strerror}") from None
+        named = data.get("preset") if isinstance(data, dict) else None
+        if preset and named and preset != named:
+            raise ValueError(f"--preset {preset} but {config} names preset {named!r}; drop one of them")
+        cfg = TrainConfig.from_dict({"preset": preset or "small", **data} if isinstance(data, dict) else data)
+    else:
+        cfg = TrainConfig.preset_config(preset or "small")
+    if policy:
+        cfg = cfg.with_policy(policy)
+    return cfg.override(parse_sets(sets))
+
+
+def parse_command(argv: list[str]) -> TrainCommand:
+    """argv -> the command, its config resolved (tyro's own errors exit 2, with the nearest flag names)."""
+    first = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    for name in ("--config", "--preset", "--policy"):
+        first.add_argument(name)
+    first.add_argument("--set", action="append", default=[])
+    known, _ = first.parse_known_args(argv)
+    base = base_config(known.config, known.preset, known.policy, known.set)
+    first_line, *_, precedence = __doc__.strip().split("\n\n")
+    return tyro.cli(TrainCommand, args=argv, default=TrainCommand(cfg=base), prog="avavla train",
+                    description=f"{first_line}\n\n{precedence}")
 
 
 def cli_main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="avavla train", description=__doc__.split("\n")[0])
-    ap.add_argument("--stage", default="all", help="bc | warmup | ppo | calibrate | all (or a comma list)")
-    ap.add_argument("--preset", default="small", help="training preset: small | paper | tiny")
-    ap.add_argument("--policy", help="ava (AVA-VLA, the default) | cot (explicit chain-of-thought baseline, stage bc)")
-    ap.add_argument("--config", help="a JSON file written by a previous run (train_config.json)")
-    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override, e.g. bc.steps=200")
-    ap.add_argument("--out", help="run folder (same as --set out_dir=...)")
-    ap.add_argument("--resume", action="store_true", help="continue the stages' checkpoints in --out")
-    ap.add_argument("--no-progress", action="store_true")
-    ap.add_argument("--tensorboard", action="store_true", help="mirror the log to TensorBoard")
-    ap.add_argument("--wandb", metavar="PROJECT", help="mirror the log to Weights & Biases")
-    args = ap.parse_args(argv)
     try:
-        cfg = build_config(args)
-        stages = resolve_stages(args.stage, cfg.policy)
-        results = train(cfg, stages, resume=args.resume, show_progress=not args.no_progress,
-                        tensorboard=args.tensorboard, wandb_project=args.wandb)
+        cmd = parse_command(argv)
+    except ValueError as e:
+        raise SystemExit(f"avavla train: {e}") from None
+    if cmd.print_config:
+        print(json.dumps(cmd.cfg.to_dict(), indent=2))
+        return 0
+    try:
+        stages = resolve_stages(cmd.stage, cmd.cfg.policy)
+        results = train(cmd.cfg, stages, resume=cmd.resume, show_progress=cmd.progress,
+                        tensorboard=cmd.tensorboard, wandb_project=cmd.wandb)
     except ValueError as e:
         raise SystemExit(f"avavla train: {e}") from None
     print(json.dumps({k: {m: v for m, v in r.items() if isinstance(v, (int, float, str))} for k, r in results.items()},

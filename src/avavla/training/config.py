@@ -1,7 +1,8 @@
 """Typed configuration of the four training stages (paper appendix, Training Procedure).
 
 Presets: `small` (default: a 2-core CPU, minutes per stage), `paper` (the appendix's PPO table
-and step counts), `tiny` (tests). `--set stage.field=value` overrides any field.
+and step counts), `tiny` (tests). Every field is a flag of `avavla train` (tyro reads the
+comment beside it as its help): `--bc.steps 200`, or in the compact form `--set bc.steps=200`.
 """
 
 from __future__ import annotations
@@ -10,6 +11,9 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
+
+import tyro
 
 from avavla.config import AVAConfig, config_class, config_for_policy, policy_name
 from avavla.utils.names import lookup, unknown_name_error
@@ -17,12 +21,15 @@ from avavla.utils.names import lookup, unknown_name_error
 STAGES = ("bc", "warmup", "ppo", "calibrate")
 # the stages each policy has: warmup, PPO and calibration act on AVA-VLA's latent loop and exit gate
 POLICY_STAGES = {"ava": STAGES, "cot": ("bc",)}
+OutDir = Annotated[str, tyro.conf.arg(aliases=("--out",))]  # `avavla train --out DIR` for short
 
 
 @dataclass
 class DataConfig:
+    """The demonstrations every stage reads."""
+
     root: str = "data/demo"  # dataset folder written by `avavla collect`
-    val_fraction: float = 0.1  # episodes held out (calibration labels, validation loss)
+    val_fraction: float = 0.1  # episodes held out per task (calibration, validation); fixed in the run's split.json
     num_workers: int = 0  # DataLoader workers (the loader decodes images once, in memory)
 
 
@@ -33,9 +40,9 @@ class SupervisedConfig:
     steps: int = 1500  # optimiser steps
     batch_size: int = 64  # per rank
     lr: float = 3e-4  # peak learning rate (AdamW)
-    weight_decay: float = 1e-4
+    weight_decay: float = 1e-4  # AdamW weight decay
     lr_warmup_steps: int = 100  # linear warm-up (capped at steps), then cosine decay to lr * min_lr_ratio
-    min_lr_ratio: float = 0.1
+    min_lr_ratio: float = 0.1  # the cosine schedule ends at lr * this
     grad_clip: float = 1.0  # global grad-norm clip
     smoothness: float = 0.0  # lambda2 on ||z_{k+1} - z_k||^2 / latent_dim (Stage 2: 0.1)
     u_mode: str = "zero"  # update actions: "zero" (Stage 1), "sample" or "mean" (Stage 2)
@@ -43,7 +50,7 @@ class SupervisedConfig:
     paraphrase: bool = True  # each sample's instruction drawn from its task's training wordings (envs/wordings.py)
     word_dropout: float = 0.1  # probability of dropping each instruction word
     ema_decay: float = 0.999  # EMA of the trained weights, saved as the stage's policy (0: off)
-    log_every: int = 25
+    log_every: int = 25  # steps between log.jsonl lines
     ckpt_every: int = 250  # steps between resumable checkpoints
 
     def __post_init__(self):
@@ -65,41 +72,39 @@ class PPOConfig:
     n_envs: int = 4  # Meta-World envs per rank
     rollout_steps: int = 64  # control steps per env per iteration
     reasoning_steps: int = 0  # fixed K during rollouts (the gate is not used in Stage 3); 0 = model max_steps
-    lr_policy: float = 3e-5
-    lr_critic: float = 1e-4
-    clip: float = 0.2
+    lr_policy: float = 3e-5  # Adam learning rate of everything but the critic
+    lr_critic: float = 1e-4  # Adam learning rate of the critic V(z)
+    clip: float = 0.2  # PPO ratio clip epsilon
     gamma: float = 0.99  # across control steps; 1 within one step's reasoning iterations
-    gae_lambda: float = 0.95
+    gae_lambda: float = 0.95  # GAE lambda across control steps
     entropy_coef: float = 0.01  # lambda1 on H(pi_phi): a loss term (default) or the paper's reward
     smoothness_coef: float = 0.1  # lambda2 on ||dz||^2 / latent_dim: a loss term (default) or the paper's reward
     # "none": reasoning decisions earn no reward and lambda1 / lambda2 act as loss terms (DESIGN.md section 2);
     # "paper": r_k = -lambda1 H - lambda2 ||dz||^2 as written, which pays the policy to avoid success (issue 9)
-    reasoning_reward: str = "none"
+    reasoning_reward: str = "none"  # "none": lambda1 / lambda2 are loss terms; "paper": they are rewards r_k
     log_std_floor: float = -2.0  # per-dimension floor on log sigma_u: penalty below it (denoising stops there)
-    log_std_floor_coef: float = 1.0
-    # "mean": roll out the action head's mean, the action evaluation executes, exploring through u only
-    # (DPPO / ReinFlow); "sample": sample chunks from the Gaussian head (its sigma is not fitted by BC)
-    rollout_actions: str = "mean"
+    log_std_floor_coef: float = 1.0  # weight of the log-std floor penalty
+    # "mean": the action evaluation executes, exploring through u only (DPPO / ReinFlow); "sample":
+    # chunks from the Gaussian head, whose sigma BC does not fit
+    rollout_actions: str = "mean"  # rollout chunks: the action head's "mean" or a "sample" from its Gaussian
     minibatch_size: int = 64  # decision sequences (control steps) per minibatch
-    epochs: int = 4
-    grad_clip: float = 1.0
-    value_coef: float = 0.5
+    epochs: int = 4  # passes over each rollout
+    grad_clip: float = 1.0  # global grad-norm clip
+    value_coef: float = 0.5  # weight of the critic's value loss
     critic_warmup_iterations: int = 2  # first iterations update the critic only (it starts fresh)
-    # "gae": the critic's GAE over rollout_steps control steps; "grouped": critic-free RLOO over
-    # groups of group_size whole episodes from one task and seed (RIPT-VLA, SimpleVLA-RL): each
-    # episode's decisions get its return minus the mean of the others'; groups that all succeed or
-    # all fail carry no signal and are dropped
-    advantage: str = "gae"
-    group_size: int = 4
+    # "grouped" (RIPT-VLA, SimpleVLA-RL): each episode's decisions get its return minus the mean of the
+    # others' in its group; groups that all succeed or all fail carry no signal and are dropped
+    advantage: str = "gae"  # "gae": the critic's GAE; "grouped": critic-free RLOO over groups of episodes
+    group_size: int = 4  # "grouped": whole episodes per group, one task and seed
     lambda_within_step: float = 1.0  # GAE lambda between reasoning iterations of one control step
     bootstrap_truncated: bool = True  # an episode cut by max_episode_steps bootstraps from V(last frame)
     shaped_reward: bool = False  # add the simulator's shaped reward (scaled) to the success reward
-    shaped_scale: float = 0.01
-    success_reward: float = 1.0
+    shaped_scale: float = 0.01  # scale of the shaped reward when shaped_reward is on
+    success_reward: float = 1.0  # reward of the step that reaches success
     bc_coef: float = 0.0  # optional BC term on demonstrations against collapse
     max_episode_steps: int = 500  # env step limit during rollouts (the evaluation protocol's horizon)
-    log_every: int = 1
-    ckpt_every: int = 5
+    log_every: int = 1  # iterations between log.jsonl lines
+    ckpt_every: int = 5  # iterations between resumable checkpoints
     torch_threads: int = 1  # CPU intra-op threads during Stage 3 (0: torch's default); see ppo.run_ppo
 
     def __post_init__(self):
@@ -116,28 +121,25 @@ class PPOConfig:
 class CalibrateConfig:
     """Stage 4: exit-gate calibration (labels, BCE, tau sweep, risk-controlled tau)."""
 
-    # "deviation": z_k is safe to exit when its executed actions lie within risk_epsilon of full
-    # depth's, the event the risk test certifies (issue 9: the paper's look-ahead labels disagreed
-    # with it on 29% of states); "lookahead": the paper's rule (lookahead / delta / quality below)
-    label_rule: str = "deviation"
+    # "deviation" labels the event the risk test certifies (issue 9: the paper's look-ahead labels
+    # disagreed with it on 29% of states)
+    label_rule: str = "deviation"  # exit labels: "deviation" (within risk_epsilon of full depth) or "lookahead"
     lookahead: int = 3  # k: iterations of look-ahead that define "no further improvement"
     delta: float = 0.05  # a state is positive when going on improves quality by less than this
     quality: str = "action_error"  # "action_error" against demonstrations, or "value" (critic)
     steps: int = 300  # BCE optimiser steps
-    batch_size: int = 64
-    lr: float = 1e-3
-    # candidate thresholds: this grid plus `score_quantiles` quantiles of the held-out gate scores
-    # (scores saturate near 1, where a fixed grid has no points: median 0.988 at depth 4, issue 9)
-    taus: tuple[float, ...] = (0.3, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)
-    score_quantiles: int = 64
+    batch_size: int = 64  # samples per BCE step and per traced batch
+    lr: float = 1e-3  # Adam learning rate of the exit gate
+    taus: tuple[float, ...] = (0.3, 0.4, 0.5, 0.55, 0.6, 0.7, 0.8, 0.9, 0.95, 0.98, 0.99)  # candidate thresholds
+    # scores saturate near 1, where a fixed grid has no points (median 0.988 at depth 4, issue 9)
+    score_quantiles: int = 64  # quantiles of the held-out gate scores added to the taus
     risk_epsilon: float = 0.1  # tolerated ||a_exit - a_full||_inf over the executed actions (normalised units)
     risk_delta: float = 0.1  # tolerated probability of exceeding epsilon
     risk_confidence: float = 0.05  # LTT error level of the binomial bound
-    # held-out frames of one episode are correlated: the risk test keeps only frames with
-    # frame_index % risk_stride == 0 (this many env steps apart) as its samples
-    risk_stride: int = 8
+    # held-out frames of one episode are correlated, so the risk test thins them
+    risk_stride: int = 8  # the risk test keeps frames with frame_index % risk_stride == 0
     max_batches: int = 100  # batches for labels / the sweep, each of train and held-out (repeats are dropped)
-    log_every: int = 25
+    log_every: int = 25  # steps between log.jsonl lines
 
     def __post_init__(self):
         if self.label_rule not in ("deviation", "lookahead"):
@@ -149,17 +151,19 @@ class CalibrateConfig:
 
 @dataclass
 class TrainConfig:
-    model: AVAConfig = field(default_factory=lambda: AVAConfig(action_head="gaussian"))
-    data: DataConfig = field(default_factory=DataConfig)
-    bc: SupervisedConfig = field(default_factory=SupervisedConfig)
-    warmup: SupervisedConfig = field(default_factory=lambda: SupervisedConfig(
+    """Everything a training run reads; saved as <out_dir>/train_config.json."""
+
+    model: AVAConfig = field(default_factory=lambda: AVAConfig(action_head="gaussian"))  # the model
+    data: DataConfig = field(default_factory=DataConfig)  # the demonstrations
+    bc: SupervisedConfig = field(default_factory=SupervisedConfig)  # Stage 1: behaviour cloning
+    warmup: SupervisedConfig = field(default_factory=lambda: SupervisedConfig(  # Stage 2: latent warmup
         steps=500, lr=1e-4, smoothness=0.1, u_mode="sample", lr_warmup_steps=50))
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)  # Stage 3: PPO on task reward
+    calibrate: CalibrateConfig = field(default_factory=CalibrateConfig)  # Stage 4: exit-gate calibration
     suite: str = "mt10"  # tasks for PPO rollouts and evaluation (a suite or a task name)
-    out_dir: str = "runs/default"  # one folder per stage below it, plus log.jsonl
-    seed: int = 0
-    preset: str = "small"
+    out_dir: OutDir = "runs/default"  # run folder: one folder per stage, log.jsonl, split.json
+    seed: int = 0  # base seed of initialisation, data order, the episode split and rollouts
+    preset: str = "small"  # preset the defaults come from: small | paper | tiny
 
     # --- presets and overrides
     @classmethod

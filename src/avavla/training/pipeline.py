@@ -18,6 +18,7 @@ from avavla.training.run import (
     rank_device,
     seed_everything,
 )
+from avavla.training.preflight import check_preconditions, dataset_root, save_split
 from avavla.training.supervised import batches, run_supervised
 from avavla.utils.names import lookup
 
@@ -40,19 +41,11 @@ def check_stages(policy: str, stages: list[str]) -> None:
                          f"AVA-VLA's latent reasoning loop and exit gate, which it does not have (run --stage bc)")
 
 
-def _dataset_root(cfg: TrainConfig) -> Path:
-    root = Path(cfg.data.root)
-    if not (root / "meta" / "info.json").exists():
-        raise ValueError(f"data.root={str(root)!r} holds no dataset (no meta/info.json); make one with "
-                         f"`avavla collect --suite {cfg.suite} --out {root}`")
-    return root
+def _datasets(cfg: TrainConfig, split: dict):
+    from avavla.data import DemoDataset
 
-
-def _datasets(cfg: TrainConfig):
-    from avavla.data import DemoDataset, split_episodes
-
-    root = _dataset_root(cfg)
-    train_eps, val_eps = split_episodes(root, cfg.data.val_fraction, seed=cfg.seed)
+    root = dataset_root(cfg)
+    train_eps, val_eps = split["train"], split["val"]
     m = cfg.model
     kw = dict(chunk_size=m.chunk_size, cameras=list(m.cameras), image_size=m.image_size, state_dim=m.state_dim,
               action_dim=m.action_dim)
@@ -64,7 +57,7 @@ def _initial_policy(cfg: TrainConfig, stage: str, out: Path, device: str, data) 
         from avavla.data import load_stats
 
         model = cfg.model.with_overrides({"device": device})
-        return policy_class(model).for_dataset(model, load_stats(_dataset_root(cfg)), data()[0])
+        return policy_class(model).for_dataset(model, load_stats(dataset_root(cfg)), data()[0])
     previous = STAGES[STAGES.index(stage) - 1]
     path = out / previous / "policy"
     if not (path / "model.safetensors").exists():
@@ -84,34 +77,35 @@ def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, d
         return run_ppo(policy, cfg.ppo, run, resolve_suite(cfg.suite), demos=demos)
     from avavla.training.calibrate import run_calibrate
 
-    train_ds, val_ds = data()
-    if val_ds is None:  # the risk guarantee holds only on data the gate was not trained on
-        raise ValueError(f"calibration needs held-out episodes; data.val_fraction={cfg.data.val_fraction} left none "
-                         f"in {cfg.data.root}")
+    train_ds, val_ds = data()  # held-out episodes exist: check_preconditions refused a run without them
     return run_calibrate(policy, cfg.calibrate, run, batches(train_ds, cfg.calibrate.batch_size, run),
                          batches(val_ds, cfg.calibrate.batch_size, run))
 
 
 def train(cfg: TrainConfig, stages: list[str], resume: bool = False, show_progress: bool = True,
           tensorboard: bool = False, wandb_project: str | None = None) -> dict:
-    """Run `stages` (in pipeline order) into cfg.out_dir; returns {stage: metrics}."""
+    """Run `stages` (in pipeline order) into cfg.out_dir; returns {stage: metrics}.
+
+    Every stage still to run is checked before the first step (check_preconditions)."""
     check_stages(cfg.policy, stages)
-    d = init_distributed(cfg.model.device)
-    device = rank_device(cfg.model.device, d)
     out = Path(cfg.out_dir)
     existing = [s for s in stages if (out / s / "trainer_state.json").exists()]
     if existing and not resume:
         raise ValueError(f"{out} already has checkpoints for {existing}; pass --resume to continue them "
                          f"or choose another --out")
+    split = check_preconditions(cfg, stages, tensorboard, wandb_project)
+    d = init_distributed(cfg.model.device)
+    device = rank_device(cfg.model.device, d)
     if d.is_main:
         out.mkdir(parents=True, exist_ok=True)
         cfg.save(out / "train_config.json")
+        save_split(out, split)
     logger = JsonlLogger(out / "log.jsonl", d.is_main, tensorboard, wandb_project)
     cache: dict = {}
 
     def data():
         if "ds" not in cache:
-            cache["ds"] = _datasets(cfg)
+            cache["ds"] = _datasets(cfg, split)
         return cache["ds"]
 
     results, policy = {}, None

@@ -11,10 +11,14 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import pickle
 import random
+import statistics
 import time
+import warnings
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,6 +28,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from avavla.policy import AVAPolicy
+from avavla.utils.extras import require_extra
 from avavla.utils.io import atomic_dir, atomic_write_text, recover_interrupted_swap, remove_stale_temps
 
 STATE_PT, STATE_JSON = "trainer_state.pt", "trainer_state.json"
@@ -94,8 +99,9 @@ class JsonlLogger:
     def __init__(self, path: Path, enabled: bool, tensorboard: bool = False, wandb_project: str | None = None):
         self.path, self.enabled = path, enabled
         self.tb = self.wandb = None
+        check_mirrors(tensorboard, wandb_project)
         if enabled and tensorboard:
-            from torch.utils.tensorboard import SummaryWriter  # needs the tensorboard package
+            from torch.utils.tensorboard import SummaryWriter
 
             self.tb = SummaryWriter(str(path.parent / "tensorboard"))
         if enabled and wandb_project:
@@ -130,6 +136,44 @@ class JsonlLogger:
         return len(lines) - len(keep)
 
 
+def check_mirrors(tensorboard: bool, wandb_project: str | None) -> None:
+    """--tensorboard / --wandb without their package: a one-line error naming the extra."""
+    if tensorboard:
+        require_extra(("tensorboard",), "tensorboard", "--tensorboard")
+    if wandb_project:
+        require_extra(("wandb",), "wandb", "--wandb")
+
+
+class LossWatch:
+    """Flags losses that explode: non-finite, or over `factor` x the running median of their last
+    `window` logged values (issue 13: a tiny run's smoothness reading reached 4e6 unnoticed)."""
+
+    def __init__(self, factor: float = 100.0, window: int = 50, min_history: int = 3):
+        self.factor, self.window, self.min_history = factor, window, min_history
+        self.history: dict[str, deque] = {}  # key -> its last `window` finite values
+
+    @staticmethod
+    def watched(key: str) -> bool:
+        name = key.rsplit("/", 1)[-1]
+        return name.endswith("loss") or name == "smoothness"
+
+    def check(self, metrics: dict) -> dict[str, str]:
+        """{key: what happened} for the losses of this row that exploded ("smoothness=4e+06 is 2000x ...")."""
+        problems = {}
+        for key, value in metrics.items():
+            if not self.watched(key) or not isinstance(value, (int, float)) or isinstance(value, bool):
+                continue
+            seen = self.history.setdefault(key, deque(maxlen=self.window))
+            if not math.isfinite(value):
+                problems[key] = f"{key}={value}"
+                continue
+            median = statistics.median(seen) if len(seen) >= self.min_history else 0.0
+            if median > 0 and abs(value) > self.factor * median:
+                problems[key] = f"{key}={value:.3g} is {abs(value) / median:.0f}x its running median {median:.3g}"
+            seen.append(value)
+        return problems
+
+
 def _kept(line: str, stage: str, step: int | None) -> bool:
     try:
         row = json.loads(line)
@@ -152,6 +196,9 @@ class StageRun:
     device: str = "cpu"
     seed: int = 0  # the run's base seed, the same on every rank (DistributedSampler needs that)
     show_progress: bool = True
+    watch: LossWatch = field(default_factory=LossWatch)
+    bar: tqdm | None = field(default=None, repr=False)  # the open progress bar, for loss warnings
+    warned: set = field(default_factory=set)  # losses already warned about on stderr (once each)
 
     @property
     def rank_seed(self) -> int:
@@ -167,11 +214,22 @@ class StageRun:
         return self.dist.is_main
 
     def log(self, step: int, metrics: dict) -> None:
+        """One log.jsonl line; a loss that exploded adds a `warning` to it and to the progress bar."""
+        problems = self.watch.check(metrics)
+        if problems:
+            warning = "; ".join(problems.values())
+            metrics = {**metrics, "warning": warning}
+            if self.bar is not None:
+                self.bar.set_postfix_str(f"{getattr(self.bar, 'postfix', None) or ''} WARNING {warning}".strip())
+            if self.is_main and set(problems) - self.warned:
+                warnings.warn(f"stage {self.stage!r} step {step}: {warning}", stacklevel=2)
+            self.warned |= set(problems)
         self.logger.log(self.stage, step, metrics)
 
     def progress(self, total: int, initial: int = 0):
-        return tqdm(total=total, initial=initial, desc=self.stage, disable=not (self.is_main and self.show_progress),
-                    dynamic_ncols=True)
+        self.bar = tqdm(total=total, initial=initial, desc=self.stage,
+                        disable=not (self.is_main and self.show_progress), dynamic_ncols=True)
+        return self.bar
 
     def wrap(self, module: torch.nn.Module) -> torch.nn.Module:
         """DistributedDataParallel when running under torchrun, the module itself otherwise."""
