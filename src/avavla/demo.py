@@ -61,7 +61,7 @@ def collect_data(cfg: DemoConfig, root: Path, image_size: int, cameras: tuple[st
 def evaluate_checkpoint(path: Path, cfg: DemoConfig, out: Path, fixed_depth: bool = False) -> dict:
     """Success per task; fixed_depth runs the depth the policy was trained at (a BC policy has no gate)."""
     from avavla.envs import EnvConfig
-    from avavla.evaluation import evaluate
+    from avavla.evaluation import evaluate, task_metrics
     from avavla.policy import AVAPolicy
 
     policy = AVAPolicy.from_pretrained(path).eval()
@@ -71,16 +71,18 @@ def evaluate_checkpoint(path: Path, cfg: DemoConfig, out: Path, fixed_depth: boo
     env_cfg = EnvConfig(image_size=policy.config.image_size, cameras=policy.config.cameras)
     res = evaluate(policy, cfg.tasks, episodes_per_task=cfg.eval_episodes, max_steps=cfg.eval_max_steps,
                    n_envs=min(2, cfg.eval_episodes), out_dir=out, env_cfg=env_cfg)
-    return {"per_task": {t: r["pc_success"] for t, r in res["per_task"].items()},
+    return {"per_task": {t: r["pc_success"] for t, r in task_metrics(res).items()},
             "overall": res["overall"]["pc_success"], **policy.usage_summary()}
 
 
 def latency(path: Path) -> dict:
-    from avavla.bench.latency import bench_batch1
+    from avavla.bench.latency import bench_batch1, fresh_cot
     from avavla.policy import AVAPolicy
 
     policy = AVAPolicy.from_pretrained(path).eval()
-    rows = bench_batch1(policy, n=50, warmup=5, adaptive_depth=2, trained_gate=True)["rows"]
+    cot, tokens = fresh_cot(policy)  # bench_batch1 times a CoT baseline beside; the demo reports AVA's rows only
+    rows = bench_batch1(policy, n=50, warmup=5, adaptive_depth=2, trained_gate=True, cot=cot.eval(),
+                        cot_tokens=tokens)["rows"]
     return {"adaptive_ms": rows["adaptive"]["mean_ms"], "adaptive_steps": rows["adaptive"]["mean_steps"],
             "direct_ms": rows["direct"]["mean_ms"], "fixed_10_ms": rows["fixed_10"]["mean_ms"]}
 

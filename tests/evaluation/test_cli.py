@@ -3,6 +3,7 @@ import json
 import pytest
 
 from avavla.cli import main
+from avavla.evaluation import task_metrics
 
 pytestmark = pytest.mark.sim
 
@@ -12,7 +13,7 @@ def test_eval_cli_smoke(tmp_path, capsys):
                "--image-size", "32", "--sync", "--no-progress", "--perturb", "lighting=1", "--out", str(tmp_path)])
     assert rc == 0
     info = json.loads((tmp_path / "eval_info.json").read_text())
-    assert info["per_task"]["reach-v3"]["n_episodes"] == 2
+    assert task_metrics(info)["reach-v3"]["n_episodes"] == 2
     assert info["config"]["env"]["perturbations"]
     assert "reproduce: avavla eval" in capsys.readouterr().err
 
@@ -25,7 +26,8 @@ def test_env_follows_checkpoint_unless_flags_say_otherwise():
     policy = SimpleNamespace(config=SimpleNamespace(image_size=96, cameras=["gripperPOV"]))
     args = build_parser().parse_args(["--policy", "x", "--out", "y"])
     assert env_overrides(policy, args) == {"image_size": 96, "cameras": ("gripperPOV",)}
-    args = build_parser().parse_args(["--policy", "x", "--out", "y", "--image-size", "32", "--cameras", "corner,corner2"])
+    args = build_parser().parse_args(["--policy", "x", "--out", "y", "--image-size", "32",
+                                      "--cameras", "corner,corner2"])
     assert env_overrides(policy, args) == {"image_size": 32, "cameras": ("corner", "corner2")}
     assert env_overrides(object(), build_parser().parse_args(["--policy", "x", "--out", "y"])) == {
         "image_size": 64, "cameras": ("corner2",)}

@@ -57,3 +57,15 @@ def test_cli_refuses_unpaired_rows(tmp_path, capsys):
 def test_cli_names_a_folder_without_results(tmp_path, capsys):
     assert cli_main([f"bc={tmp_path}"]) == 2
     assert "no eval_info.json" in capsys.readouterr().err
+
+
+def test_cli_reads_lerobot_schema_beside_the_old_dict_form(tmp_path, capsys):
+    from avavla.evaluation.schema import task_entry
+
+    old = write_eval(tmp_path / "old", {"reach-v3": [0, 1, 0, 1]})
+    new = tmp_path / "new"
+    new.mkdir()
+    entry = task_entry("reach-v3", {"successes": [True] * 4, "seeds": list(range(10_000, 10_004))})
+    (new / "eval_info.json").write_text(json.dumps({"per_task": [entry]}))
+    assert cli_main([f"old={old}", f"new={new}"]) == 0
+    assert "| new | 4 | 100.0" in capsys.readouterr().out

@@ -14,7 +14,8 @@ def write_run(run):
     rows.append({"stage": "bc", "step": 50, "time": 1.0, "loss": 0.5, "val/loss": 0.5})  # re-logged after a resume
     (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n{\"stage\": \"bc\", \"st")
     (run / "calibrate").mkdir()
-    sweep = [{"tau": t, "mean_steps": 6 - 5 * (1 - t), "risk": 0.2 * (1 - t), "action_error": 0.1} for t in (0.3, 0.6, 0.9)]
+    sweep = [{"tau": t, "mean_steps": 6 - 5 * (1 - t), "risk": 0.2 * (1 - t), "action_error": 0.1}
+             for t in (0.3, 0.6, 0.9)]
     (run / "calibrate" / "calibration.json").write_text(json.dumps({"tau": 0.6, "tau_source": "ltt", "sweep": sweep}))
 
 
@@ -29,8 +30,13 @@ def test_plot_writes_a_png_per_stage_calibration_and_success(tmp_path, capsys):
     write_run(tmp_path)
     ev = tmp_path / "ev"
     ev.mkdir()
-    (ev / "eval_info.json").write_text(json.dumps({"per_task": {"reach-v3": {"pc_success": 50.0}}}))
-    assert cli_main([str(tmp_path), "--evals", f"bc={ev}"]) == 0
+    (ev / "eval_info.json").write_text(json.dumps({"per_task": {"reach-v3": {"pc_success": 50.0}}}))  # the old form
+    new = tmp_path / "new"
+    new.mkdir()
+    entry = {"task_group": "easy", "task_id": 23, "task": "reach-v3",
+             "metrics": {"successes": [True], "pc_success": 100.0}}
+    (new / "eval_info.json").write_text(json.dumps({"per_task": [entry]}))  # lerobot's schema
+    assert cli_main([str(tmp_path), "--evals", f"bc={ev}", f"full={new}"]) == 0
     for name in ("curves_bc.png", "curves_ppo.png", "calibration.png", "success.png"):
         data = (tmp_path / "plots" / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000

@@ -69,3 +69,31 @@ def test_runner_rejects_bad_policies_and_outputs():
 
     with pytest.raises(ValueError, match=r"shape \(2, 7\); expected \(2, 4\)"):
         PolicyRunner(Wrong()).act(fake_obs(2), 2)
+
+
+def test_reasoning_trace_keeps_active_samples_of_each_new_call():
+    from avavla.evaluation.policies import ReasoningTrace
+
+    class Reasoner:  # what the trace reads of an AVAPolicy: usage counters and last_info
+        reasoning_unit, tau, min_steps, max_steps = "iterations", 0.5, 1, 3
+        usage = {"calls": 0}
+
+        def call(self, steps):
+            self.usage = {"calls": self.usage["calls"] + 1}
+            scores = np.full((len(steps), 3), np.nan)
+            for i, s in enumerate(steps):
+                scores[i, :s] = 0.2 * np.arange(1, s + 1)
+            self.last_info = {"reasoning_steps": np.array(steps), "exit_scores": scores, "timing": {"infer_ms": 2.0}}
+
+    policy, trace = Reasoner(), ReasoningTrace()
+    assert trace.summary(policy) is None  # nothing recorded: a baseline's eval_info has "ava": null
+    policy.call([1, 3])
+    trace.record(policy, np.array([True, True]))
+    trace.record(policy, np.array([True, True]))  # an action from the queue: no new call, nothing recorded
+    policy.call([2, 3])
+    trace.record(policy, np.array([True, False]))  # the second env's episode has ended
+    out = trace.summary(policy)
+    assert out["control_steps"] == 3 and out["mean_reasoning_steps"] == 2.0
+    assert out["reasoning_steps_histogram"] == {"1": 1, "2": 1, "3": 1}
+    assert out["exit_score"]["mean"] == pytest.approx((0.2 + 0.6 + 0.4) / 3)
+    assert out["exit_rule"] == {"tau": 0.5, "min_steps": 1, "max_steps": 3} and out["latency_ms"]["mean"] == 2.0

@@ -67,8 +67,9 @@ def fresh_cot(policy: AVAPolicy, tokens: int | None = None) -> tuple[CoTPolicy, 
 
 
 def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, trained_gate: bool,
-                 cot: CoTPolicy, cot_tokens: int | None = None) -> dict:
-    """cot_tokens: the token count scheduled on an untrained decoder (None: `cot` runs to its own <eos>)."""
+                 cot: CoTPolicy, cot_tokens: int | None = None, depths: tuple[int, ...] = (3, 5, 10)) -> dict:
+    """cot_tokens: the token count scheduled on an untrained decoder (None: `cot` runs to its own <eos>);
+    depths: the fixed-depth rows beside direct (depth 1), fixed_<d> (the experiments add K_max)."""
     cfg = policy.config
     obs = fake_obs(cfg, None)
     policy.reset()
@@ -107,8 +108,9 @@ def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, tr
         return fn
 
     # the *_modules rows run the same calls through the nn.Modules (fused_inference=False)
-    fns = {"direct": run(1), "fixed_3": run(3), "fixed_5": run(5), "fixed_10": run(10), "adaptive": run(None),
-           "direct_modules": run(1, fused=False), "fixed_10_modules": run(10, fused=False),
+    deepest = max(depths)
+    fns = {"direct": run(1), **{f"fixed_{d}": run(d) for d in depths}, "adaptive": run(None),
+           "direct_modules": run(1, fused=False), f"fixed_{deepest}_modules": run(deepest, fused=False),
            "encoder": lambda: _encode_synced(policy, validated), **{row: run_cot(row) for row in COT_ROWS}}
     with torch.inference_mode():
         times = _interleaved(fns, n, warmup)
@@ -116,11 +118,12 @@ def bench_batch1(policy: AVAPolicy, n: int, warmup: int, adaptive_depth: int, tr
     rows["adaptive"]["mean_steps"] = float(np.mean(steps_used[-n:]))
     for row in COT_ROWS:
         rows[row]["mean_steps"] = float(np.mean(tokens_used[row][-n:]))  # tokens written per step
-    for d, key in ((1, "direct"), (3, "fixed_3"), (5, "fixed_5"), (10, "fixed_10"), (1, "direct_modules"),
-                   (10, "fixed_10_modules")):
+    for d, key in ((1, "direct"), *((d, f"fixed_{d}") for d in depths), (1, "direct_modules"),
+                   (deepest, f"fixed_{deepest}_modules")):
         rows[key]["mean_steps"] = float(d)
-    iteration_ms = (rows["fixed_10"]["p50_ms"] - rows["direct"]["p50_ms"]) / 9
-    modules_ms = (rows["fixed_10_modules"]["p50_ms"] - rows["direct_modules"]["p50_ms"]) / 9
+    # one iteration: the slope from depth 1 to the deepest row (10 by default)
+    iteration_ms = (rows[f"fixed_{deepest}"]["p50_ms"] - rows["direct"]["p50_ms"]) / max(deepest - 1, 1)
+    modules_ms = (rows[f"fixed_{deepest}_modules"]["p50_ms"] - rows["direct_modules"]["p50_ms"]) / max(deepest - 1, 1)
     written = rows["cot_full"]["mean_steps"]
     cot_info = {"ms_per_token": (rows["cot_full"]["p50_ms"] - rows["cot_0"]["p50_ms"]) / max(written, 1.0),
                 "tokens_full": written, "tokens_matched": rows["cot_matched"]["mean_steps"],

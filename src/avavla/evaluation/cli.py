@@ -13,7 +13,8 @@ from avavla.evaluation.policies import BUILTIN_POLICIES
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="avavla eval", description=__doc__)
     p.add_argument("--policy", required=True, help="checkpoint folder, or a baseline: 'expert', 'random'")
-    p.add_argument("--suite", default="mt10", help="mt10, mt50, easy, medium, hard, very_hard, or task names (comma-separated)")
+    p.add_argument("--suite", default="mt10",
+                   help="mt10, mt50, easy, medium, hard, very_hard, or task names (comma-separated)")
     p.add_argument("--episodes-per-task", type=int, default=10)
     p.add_argument("--out", required=True, help="folder for eval_info.json and videos")
     p.add_argument("--seed", type=int, default=0, help="evaluation run seed (episode seeds start at 10_000)")
@@ -24,8 +25,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cameras", help="comma-separated camera names; default: the checkpoint's, else corner2")
     p.add_argument("--perturb", action="append", default=[], metavar="NAME=SEVERITY[:SEED]",
                    help="perturbation to apply, repeatable (lighting, texture, camera_pose, object_mass, "
-                        "joint_friction, action_noise, observation_delay)")
-    p.add_argument("--fixed-depth", type=int, help="AVA policies: run exactly this many reasoning iterations (no exit gate)")
+                        "joint_friction, action_noise, observation_delay; embodiment proxies: action_gain, "
+                        "action_rotation, control_rate)")
+    p.add_argument("--fixed-depth", type=int,
+                   help="AVA policies: run exactly this many reasoning iterations (no exit gate)")
     p.add_argument("--tau", type=float, help="AVA policies: exit threshold (default: the checkpoint's calibrated tau)")
     p.add_argument("--truncate-tokens", type=int, help="CoT policies: stop reasoning after this many tokens")
     p.add_argument("--truncate-ms", type=float,

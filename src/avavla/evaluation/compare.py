@@ -22,14 +22,15 @@ from pathlib import Path
 
 import numpy as np
 
-Z95 = 1.959964
+from avavla.evaluation.schema import Z95, task_metrics, wilson
+
 # two-sided 95% Student t quantiles by degrees of freedom (for intervals over a few seeds)
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
 
 
 @dataclass
 class Run:
-    """One eval_info.json as episodes keyed by (task, episode seed) -> success (0/1)."""
+    """One eval_info.json (either schema, evaluation/schema.py): episodes by (task, episode seed) -> success (0/1)."""
 
     path: Path
     episodes: dict[tuple[str, int], int]
@@ -45,21 +46,13 @@ def load_run(folder: str | Path) -> Run:
         raise ValueError(f"{folder}: no eval_info.json (expected the --out folder of `avavla eval`)")
     try:
         info = json.loads(path.read_text())
-        episodes = {(task, int(s)): int(bool(ok)) for task, res in info["per_task"].items()
+        episodes = {(task, int(s)): int(bool(ok)) for task, res in task_metrics(info).items()
                     for s, ok in zip(res["seeds"], res["successes"], strict=True)}
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: not an eval_info.json written by `avavla eval` ({exc})") from None
     if not episodes:
         raise ValueError(f"{path}: holds no episodes")
     return Run(path, episodes)
-
-
-def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """95% Wilson score interval of a rate, in percent."""
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return 100 * (centre - half), 100 * (centre + half)
 
 
 def t_interval(values: list[float]) -> tuple[float, float] | None:
@@ -82,7 +75,8 @@ def paired_diff(a: np.ndarray, b: np.ndarray, n_boot: int = 10_000, seed: int = 
 
 def paired_arrays(base: list[Run], row: list[Run]) -> tuple[np.ndarray, np.ndarray]:
     if len(base) != len(row):
-        raise ValueError(f"cannot pair {len(row)} folders with the baseline's {len(base)}: give one per seed, in the same order")
+        raise ValueError(f"cannot pair {len(row)} folders with the baseline's {len(base)}: give one per seed, "
+                         f"in the same order")
     a, b = [], []
     for ra, rb in zip(base, row):
         if ra.episodes.keys() != rb.episodes.keys():

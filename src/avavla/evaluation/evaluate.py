@@ -4,6 +4,8 @@ Protocol (DESIGN.md section 3): N episodes per task, up to 500 steps, success = 
 `success` flag at any step; results per task, per difficulty group and overall, where
 `pc_success_group_mean` is the unweighted mean over groups that published tables report.
 Episode seeds come from `avavla.envs.seeding.eval_episode_seed`, disjoint from collection seeds.
+The result (and OUT/eval_info.json) follows lerobot-eval's schema (`avavla.evaluation.schema`), with
+what AVA-VLA adds (reasoning iterations per step, exit scores, latency) in its own `ava` block.
 """
 
 from __future__ import annotations
@@ -17,11 +19,13 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from avavla.envs import eval_episode_seed, resolve_suite, task_group
+from avavla.envs import eval_episode_seed, resolve_suite
 from avavla.envs.instructions import heldout_wordings
 from avavla.envs.metaworld_env import IMAGE_PREFIX, EnvConfig, make_env
 from avavla.envs.vector import make_vector_env
 from avavla.evaluation.policies import PolicyRunner
+from avavla.evaluation.schema import summarise, task_entry, task_ref
+from avavla.utils.io import atomic_write_text
 from avavla.utils.names import unknown_name_error
 from avavla.utils.threads import torch_threads as limit_threads
 
@@ -63,6 +67,8 @@ class BatchResult:
     successes: list[bool]
     lengths: list[int]  # steps until success or the end of the episode
     frames: dict[int, list[np.ndarray]]  # env index -> (H, W, 3) frames, for the envs recorded
+    sum_rewards: list[float]  # the env's shaped reward summed over the episode (lerobot's sum_reward)
+    max_rewards: list[float]  # ... and its maximum
 
 
 def _obs_batch(obs: dict, info: dict, runner: PolicyRunner, instructions: list[str] | None = None) -> dict:
@@ -86,22 +92,25 @@ def run_batch(venv: gym.vector.VectorEnv, runner: PolicyRunner, seeds: list[int]
     runner.reset()
     done = np.arange(n) >= len(seeds)  # (N,) finished or unused envs: their actions are ignored
     success, lengths = np.zeros(n, bool), np.zeros(n, int)
+    sum_r, max_r = np.zeros(n), np.full(n, -np.inf)
     video_key = next((k for k in obs if k.startswith(IMAGE_PREFIX)), None)
     frames = {i: [obs[video_key][i]] for i in record if video_key}
     for _ in range(max_steps):
         if done.all():
             break
-        actions = np.clip(runner.act(_obs_batch(obs, info, runner, instructions), n), -1.0, 1.0)  # (N, 4)
+        actions = np.clip(runner.act(_obs_batch(obs, info, runner, instructions), n, ~done), -1.0, 1.0)  # (N, 4)
         actions[done] = 0.0
-        obs, _, _, _, info = venv.step(actions)
+        obs, reward, _, _, info = venv.step(actions)
         lengths[~done] += 1
+        sum_r[~done] += np.asarray(reward, np.float64)[~done]
+        max_r[~done] = np.maximum(max_r, np.asarray(reward, np.float64))[~done]
         success |= np.asarray(info["episode_success"], bool) & ~done
         for i in frames:
             if not done[i]:
                 frames[i].append(obs[video_key][i])
         done |= np.asarray(info["episode_end"], bool)
     k = len(seeds)
-    return BatchResult(success[:k].tolist(), lengths[:k].tolist(), frames)
+    return BatchResult(success[:k].tolist(), lengths[:k].tolist(), frames, sum_r[:k].tolist(), max_r[:k].tolist())
 
 
 def _write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
@@ -113,30 +122,13 @@ def _write_video(path: Path, frames: list[np.ndarray], fps: int = 30) -> None:
     imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
 
 
-def summarise(per_task: dict[str, dict]) -> tuple[dict, dict]:
-    """(per_group, overall) from per-task results; groups in the suite only."""
-    per_group: dict[str, dict] = {}
-    for task, res in per_task.items():
-        group = per_group.setdefault(task_group(task), {"successes": 0, "n_episodes": 0})
-        group["successes"] += sum(res["successes"])
-        group["n_episodes"] += res["n_episodes"]
-    for group in per_group.values():
-        group["pc_success"] = 100.0 * group.pop("successes") / group["n_episodes"]
-    n = sum(r["n_episodes"] for r in per_task.values())
-    overall = {
-        "pc_success": 100.0 * sum(sum(r["successes"]) for r in per_task.values()) / n,
-        "pc_success_group_mean": float(np.mean([g["pc_success"] for g in per_group.values()])),
-        "n_episodes": n,
-    }
-    return per_group, overall
-
-
 def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int = 0, n_envs: int = 2,
              max_steps: int = 500, video_dir: str | Path | None = None, n_videos: int = 0,
              out_dir: str | Path | None = None, env_cfg: EnvConfig | None = None, async_: bool = True,
              progress: bool = True, torch_threads: int | None = 1, wording: str = "canonical") -> dict:
     """Evaluate `policy` on every task of `suite`; returns (and writes to out_dir/eval_info.json)
-    {"per_task", "per_group", "overall", "config"}.
+    {"per_task", "per_group", "overall", "config", "ava"} in lerobot-eval's schema (evaluation/schema.py;
+    "ava" is None for policies that report no reasoning).
 
     `env_cfg` is the template for every task (cameras, image size, perturbations); its task and
     max_steps are replaced. Videos of the first `n_videos` episodes (breadth-first over tasks)
@@ -159,25 +151,31 @@ def evaluate(policy, suite: str = "mt10", episodes_per_task: int = 10, seed: int
                            autoreset_mode=gym.vector.AutoresetMode.DISABLED, env_fn=make_eval_env)
     bar = tqdm(total=len(tasks) * episodes_per_task, desc=f"eval {suite}", unit="ep", disable=not progress)
     try:
-        per_task = {}
+        per_task, task_steps = [], {}
         with limit_threads(torch_threads):  # avavla.utils.threads: 1 thread beside the env workers
             for t_idx, task in enumerate(tasks):
                 venv.call("set_task", task)
-                per_task[task] = _eval_task(venv, runner, task, t_idx, len(tasks), episodes_per_task, seed,
-                                            max_steps, n_videos, video_dir, bar, wording)
+                calls = len(runner.trace.steps)
+                per_task.append(_eval_task(venv, runner, task, t_idx, len(tasks), episodes_per_task, seed,
+                                           max_steps, n_videos, video_dir, bar, wording))
+                if len(runner.trace.steps) > calls:
+                    task_steps[task] = float(np.concatenate(runner.trace.steps[calls:]).mean())
     finally:
         bar.close()
         venv.close()
 
     per_group, overall = summarise(per_task)
     overall["eval_s"] = time.perf_counter() - start
-    config = {"suite": suite, "episodes_per_task": episodes_per_task, "seed": seed, "n_envs": n_envs,
-              "max_steps": max_steps, "policy": type(policy).__name__, "env": _cfg_json(cfg),
-              "wording": wording}
-    info = {"per_task": per_task, "per_group": per_group, "overall": overall, "config": config}
+    overall["eval_ep_s"] = overall["eval_s"] / max(1, overall["n_episodes"])
+    config = {"suite": suite, "tasks": [task_ref(t) for t in tasks], "episodes_per_task": episodes_per_task,
+              "seed": seed, "n_envs": n_envs, "max_steps": max_steps, "policy": type(policy).__name__,
+              "env": _cfg_json(cfg), "wording": wording}
+    ava = runner.trace.summary(policy)
+    if ava is not None:
+        ava["per_task_mean_reasoning_steps"] = task_steps
+    info = {"per_task": per_task, "per_group": per_group, "overall": overall, "config": config, "ava": ava}
     if out_dir is not None:
-        Path(out_dir).mkdir(parents=True, exist_ok=True)
-        (Path(out_dir) / "eval_info.json").write_text(json.dumps(info, indent=2))
+        atomic_write_text(Path(out_dir) / "eval_info.json", json.dumps(info, indent=2) + "\n")
     return info
 
 
@@ -186,7 +184,7 @@ def _eval_task(venv, runner, task, t_idx, n_tasks, episodes, seed, max_steps, n_
     seeds = [eval_episode_seed(seed, e) for e in range(episodes)]
     held = heldout_wordings(task)
     texts = [held[e % len(held)] for e in range(episodes)] if wording == "heldout" else None
-    successes, lengths = [], []
+    successes, lengths, sum_r, max_r, videos = [], [], [], [], []
     for start in range(0, episodes, venv.num_envs):
         batch = seeds[start : start + venv.num_envs]
         # Breadth-first over tasks: episode e of task t is video number e * n_tasks + t.
@@ -195,14 +193,17 @@ def _eval_task(venv, runner, task, t_idx, n_tasks, episodes, seed, max_steps, n_
                         texts[start : start + venv.num_envs] if texts else None)
         for i, frames in res.frames.items():
             outcome = "success" if res.successes[i] else "failure"
-            _write_video(video_dir / f"{task}_ep{start + i:03d}_{outcome}.mp4", frames)
+            videos.append(str(video_dir / f"{task}_ep{start + i:03d}_{outcome}.mp4"))
+            _write_video(Path(videos[-1]), frames)
         successes += res.successes
         lengths += res.lengths
+        sum_r += res.sum_rewards
+        max_r += res.max_rewards
         bar.update(len(batch))
         bar.set_postfix(task=task, pc_success=f"{100 * np.mean(successes):.0f}")
     extra = {"instructions": texts} if texts else {}
-    return {"pc_success": 100.0 * float(np.mean(successes)), "n_episodes": episodes, "successes": successes, **extra,
-            "episode_lengths": lengths, "seeds": seeds, "group": task_group(task)}
+    return task_entry(task, {"sum_rewards": sum_r, "max_rewards": max_r, "successes": successes, "video_paths": videos,
+                             "seeds": seeds, "episode_lengths": lengths, **extra})
 
 
 def _check_args(episodes_per_task: int, n_envs: int, max_steps: int, n_videos: int) -> None:

@@ -19,11 +19,13 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+from avavla.evaluation.schema import task_metrics
+
 # metrics whose panels come first when a stage logs them (the rest follow in log order)
 FIRST = ("charts/success_rate", "charts/mean_reasoning_iterations", "loss", "val/loss", "losses/policy_loss")
 
 
-def _pyplot():
+def pyplot():
     try:
         import matplotlib
 
@@ -35,7 +37,8 @@ def _pyplot():
 
 
 def read_log(path: Path) -> dict[str, list[dict]]:
-    """log.jsonl rows grouped by stage; a line cut by a kill is skipped, a later row for a step replaces an earlier one."""
+    """log.jsonl rows grouped by stage; a line cut by a kill is skipped, a later row for a step replaces an
+    earlier one."""
     stages: dict[str, dict[int, dict]] = defaultdict(dict)
     for line in path.read_text().splitlines():
         try:
@@ -103,12 +106,14 @@ def plot_calibration(plt, result: dict, out: Path) -> Path:
     return path
 
 
-def plot_success(plt, evals: list[tuple[str, dict]], out: Path) -> Path:
-    tasks = sorted({t for _, info in evals for t in info["per_task"]})
+def plot_success(plt, evals: list[tuple[str, dict]], out: Path, name: str = "success.png") -> Path:
+    """Success per task of eval_info.json dicts (either schema), one bar per evaluation."""
+    per_task = [(label, task_metrics(info)) for label, info in evals]
+    tasks = sorted({t for _, metrics in per_task for t in metrics})
     width = 0.8 / len(evals)
     fig, ax = plt.subplots(figsize=(max(6, 0.7 * len(tasks) * len(evals)), 3.8))
-    for i, (label, info) in enumerate(evals):
-        ys = [info["per_task"].get(t, {}).get("pc_success", float("nan")) for t in tasks]
+    for i, (label, metrics) in enumerate(per_task):
+        ys = [metrics.get(t, {}).get("pc_success", float("nan")) for t in tasks]
         ax.bar([j + i * width for j in range(len(tasks))], ys, width, label=label)
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(tasks))], [t.removesuffix("-v3") for t in tasks],
                   rotation=45, ha="right", fontsize=8)
@@ -116,7 +121,7 @@ def plot_success(plt, evals: list[tuple[str, dict]], out: Path) -> Path:
     ax.set_ylim(0, 105)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path = out / "success.png"
+    path = out / name
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -128,7 +133,7 @@ def plot_run(run_dir: str | Path, evals: list[tuple[str, dict]] | None = None) -
     calibration = run_dir / "calibrate" / "calibration.json"
     if not log.is_file() and not evals:
         raise ValueError(f"{run_dir}: no log.jsonl (expected the --out folder of `avavla train`)")
-    plt = _pyplot()
+    plt = pyplot()
     out = run_dir / "plots"
     out.mkdir(parents=True, exist_ok=True)
     paths = [plot_curves(plt, stage, rows, out) for stage, rows in read_log(log).items()] if log.is_file() else []
@@ -148,7 +153,8 @@ def _read_eval(spec: str) -> tuple[str, dict]:
 
 
 def cli_main(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="avavla plot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(prog="avavla plot", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run_dir", help="an `avavla train --out` folder (plots go to RUN_DIR/plots)")
     p.add_argument("--evals", nargs="*", default=[], metavar="LABEL=DIR", help="eval folders to plot per task")
     args = p.parse_args(argv)

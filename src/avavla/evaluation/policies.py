@@ -66,6 +66,64 @@ class ExpertPolicy:
 BUILTIN_POLICIES = {"expert": ExpertPolicy, "random": RandomPolicy}
 
 
+class ReasoningTrace:
+    """What an AVA-VLA (or CoT) policy reported at each of its inference calls during an evaluation:
+    reasoning iterations (tokens) and the exit score of every active sample, and the call's latency.
+
+    Read from `policy.usage` / `policy.last_info` (AVAPolicy), so it costs nothing per step; policies
+    without them (the baselines) leave it empty.
+    """
+
+    def __init__(self) -> None:
+        self.steps: list[np.ndarray] = []  # per call: (n_active,) iterations each sample ran
+        self.exit_scores: list[np.ndarray] = []  # per call: (n_active,) g_omega at the exit iteration
+        self.infer_ms: list[float] = []  # per call: the batch's inference time
+        self.batch_sizes: list[int] = []
+        self._calls = 0
+
+    def record(self, policy, active: np.ndarray | None) -> None:
+        usage = getattr(policy, "usage", None)
+        if not isinstance(usage, dict) or usage.get("calls", 0) == self._calls:
+            return  # no new inference call (an action came from the queue)
+        self._calls = usage["calls"]
+        info = policy.last_info
+        steps = np.asarray(info["reasoning_steps"]).reshape(-1)  # (N,)
+        keep = np.ones(len(steps), bool) if active is None or len(active) != len(steps) else np.asarray(active)
+        self.steps.append(steps[keep])
+        scores = info.get("exit_scores")
+        if scores is not None:  # (N, max_steps), nan where not run: the score at each sample's exit
+            scores = np.asarray(scores, dtype=np.float64)
+            self.exit_scores.append(scores[np.arange(len(steps)), np.clip(steps - 1, 0, scores.shape[1] - 1)][keep])
+        self.infer_ms.append(float(info["timing"]["infer_ms"]))
+        self.batch_sizes.append(len(steps))
+
+    def summary(self, policy) -> dict | None:
+        """The eval_info.json `ava` block, or None for a policy that reports no reasoning."""
+        if not self.steps:
+            return None
+        steps = np.concatenate(self.steps)
+        values, counts = np.unique(steps, return_counts=True)
+        out = {"policy": type(policy).__name__, "reasoning_unit": getattr(policy, "reasoning_unit", "iterations"),
+               "control_steps": int(len(steps)), "mean_reasoning_steps": float(steps.mean()),
+               "reasoning_steps_histogram": {str(int(v)): int(c) for v, c in zip(values, counts)},
+               "latency_ms": _quantiles(np.asarray(self.infer_ms)) | {"batch_size": int(np.median(self.batch_sizes))},
+               "exit_rule": {k: getattr(policy, k) for k in ("tau", "min_steps", "max_steps") if hasattr(policy, k)}}
+        if self.exit_scores:
+            scores = np.concatenate(self.exit_scores)
+            out["exit_score"] = _quantiles(scores[np.isfinite(scores)])
+        for key in ("truncate_tokens", "truncate_ms"):
+            if hasattr(policy, key):
+                out["exit_rule"][key] = getattr(policy, key)
+        return out
+
+
+def _quantiles(x: np.ndarray) -> dict:
+    if not len(x):
+        return {}
+    p10, p50, p90 = np.percentile(x, [10, 50, 90])
+    return {"mean": float(x.mean()), "p10": float(p10), "p50": float(p50), "p90": float(p90)}
+
+
 def _to_numpy(x) -> np.ndarray:
     if hasattr(x, "detach"):  # torch tensor, without importing torch here
         x = x.detach().cpu().numpy()
@@ -87,13 +145,20 @@ class PolicyRunner:
         self.policy = policy
         self.needs_privileged = bool(getattr(policy, "needs_privileged", False))
         self._queue: deque = deque()
+        self.trace = ReasoningTrace()
 
     def reset(self) -> None:
         self.policy.reset()
         self._queue.clear()
 
-    def act(self, obs: dict, n_envs: int) -> np.ndarray:
-        """(N, 4) float32 actions for the batch `obs`."""
+    def act(self, obs: dict, n_envs: int, active: np.ndarray | None = None) -> np.ndarray:
+        """(N, 4) float32 actions for the batch `obs`; `active` (N,) bool marks the envs whose episode
+        is still running, the rows the reasoning trace keeps."""
+        actions = self._act(obs, n_envs)
+        self.trace.record(self.policy, active)
+        return actions
+
+    def _act(self, obs: dict, n_envs: int) -> np.ndarray:
         if hasattr(self.policy, "select_action"):
             actions = _to_numpy(self.policy.select_action(obs))
         else:
