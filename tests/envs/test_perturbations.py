@@ -1,8 +1,9 @@
+import gymnasium as gym
 import numpy as np
 import pytest
 
 from avavla.envs import PERTURBATIONS, EnvConfig, MetaWorldEnv, PerturbationSpec, make_env, make_perturbation
-from avavla.envs.perturbations import object_bodies
+from avavla.envs.perturbations import EMBODIMENT_PROXIES, ROBUSTNESS, object_bodies
 
 pytestmark = pytest.mark.sim
 
@@ -87,8 +88,9 @@ def test_observation_delay_returns_older_frame(delay):
 
 
 def test_registry_and_bad_input():
-    assert set(PERTURBATIONS) == {"lighting", "texture", "camera_pose", "object_mass", "joint_friction",
-                                  "action_noise", "observation_delay"}
+    assert ROBUSTNESS == ("lighting", "texture", "camera_pose", "object_mass", "joint_friction", "action_noise",
+                          "observation_delay")
+    assert set(PERTURBATIONS) == {*ROBUSTNESS, *EMBODIMENT_PROXIES}
     env = MetaWorldEnv(EnvConfig(task="reach", cameras=()))
     with pytest.raises(ValueError, match="did you mean 'lighting'"):
         make_perturbation(env, "lightning=1")
@@ -107,3 +109,42 @@ def test_model_perturbation_follows_set_task():
     fresh = MetaWorldEnv(EnvConfig(task="drawer-open", cameras=()))
     ids = object_bodies(fresh.model)
     assert not np.array_equal(env.unwrapped.model.body_mass[ids], fresh.model.body_mass[ids])
+
+
+class Recorder(gym.Env):
+    """A stand-in env that records the actions it receives and ends after `length` steps."""
+
+    observation_space, action_space = gym.spaces.Box(-1, 1, (1,)), gym.spaces.Box(-1, 1, (4,))
+
+    def __init__(self, length: int = 100):
+        self.actions, self.length = [], length
+
+    def reset(self, *, seed=None, options=None):
+        return np.zeros(1), {}
+
+    def step(self, action):
+        self.actions.append(np.asarray(action, float).copy())
+        return np.zeros(1), 1.0, False, len(self.actions) >= self.length, {}
+
+
+@pytest.mark.parametrize("severity", [0, 3])
+def test_embodiment_proxies_change_how_actions_reach_the_arm(severity):
+    action = np.array([0.5, 0.0, 0.4, -1.0])
+    got = {}
+    for name in EMBODIMENT_PROXIES:
+        env = make_perturbation(Recorder(), f"{name}={severity}")
+        env.reset(seed=0)
+        _, reward, *_ = env.step(action)
+        got[name] = (np.stack(env.unwrapped.actions), reward)
+    gain, rotation, rate = got["action_gain"][0], got["action_rotation"][0], got["control_rate"]
+    np.testing.assert_allclose(gain[0], [0.5 * (1 - 0.1 * severity), 0.0, 0.4 * (1 - 0.1 * severity), -1.0])
+    angle = np.deg2rad(6.0 * severity)
+    np.testing.assert_allclose(rotation[0], [0.5 * np.cos(angle), 0.5 * np.sin(angle), 0.4, -1.0], atol=1e-12)
+    assert len(rate[0]) == 1 + severity and rate[1] == 1 + severity  # held, rewards of the held steps summed
+
+
+def test_control_rate_stops_at_the_episode_end():
+    env = make_perturbation(Recorder(length=2), "control_rate=4")
+    env.reset(seed=0)
+    *_, truncated, _ = env.step(np.zeros(4))
+    assert truncated and len(env.unwrapped.actions) == 2

@@ -1,4 +1,4 @@
-"""Robustness perturbations (the paper's LIBERO+ dimensions) as gymnasium wrappers.
+"""Robustness perturbations (the paper's LIBERO+ dimensions) and embodiment proxies as gymnasium wrappers.
 
 Each wrapper takes a `severity` in [0, MAX_SEVERITY] (0 changes nothing; magnitudes grow
 linearly) and a `seed`. Random draws are made once per episode at reset, from an RNG keyed
@@ -189,6 +189,50 @@ class ObservationDelayPerturbation(Perturbation):
         return self._frames[0], reward, terminated, truncated, info
 
 
+# --- embodiment proxies (`avavla experiment transfer`) ----------------------------------------------
+# The paper transfers zero-shot from a Franka to an xArm7. Meta-World has one arm, so the transfer
+# experiment changes how the policy's actions reach it instead: a stated proxy for another embodiment's
+# kinematics and controller, not a second robot.
+class ActionGainPerturbation(Perturbation):
+    """Scales the xyz displacement by 1 - 0.1*severity (a weaker or differently geared arm); grip unchanged."""
+
+    def step(self, action):
+        from avavla.envs.metaworld_env import validate_action
+
+        action = validate_action(action).copy()
+        action[:3] *= 1.0 - 0.1 * self.severity
+        return self.env.step(action)
+
+
+class ActionRotationPerturbation(Perturbation):
+    """Rotates the xy displacement by 6 degrees*severity about the vertical (a base mounted at another yaw)."""
+
+    def step(self, action):
+        from avavla.envs.metaworld_env import validate_action
+
+        action = validate_action(action).copy()
+        c, s = np.cos(np.deg2rad(6.0 * self.severity)), np.sin(np.deg2rad(6.0 * self.severity))
+        x, y = action[0], action[1]
+        action[0], action[1] = c * x - s * y, s * x + c * y
+        return self.env.step(np.clip(action, -1.0, 1.0))
+
+
+class ControlRatePerturbation(Perturbation):
+    """Holds each action for 1 + round(severity) simulator steps (a controller at 1/(1+s) of the rate trained
+    on); reward and success are those of the held steps, and the episode keeps its simulator-step limit."""
+
+    def step(self, action):
+        total = 0.0
+        for _ in range(1 + round(self.severity)):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            total += reward
+            if terminated or truncated:
+                break
+        return obs, total, terminated, truncated, info
+
+
+EMBODIMENT_PROXIES = ("action_gain", "action_rotation", "control_rate")
+
 PERTURBATIONS: dict[str, type[Perturbation]] = {
     "lighting": LightingPerturbation,
     "texture": TexturePerturbation,
@@ -197,7 +241,11 @@ PERTURBATIONS: dict[str, type[Perturbation]] = {
     "joint_friction": JointFrictionPerturbation,
     "action_noise": ActionNoisePerturbation,
     "observation_delay": ObservationDelayPerturbation,
+    "action_gain": ActionGainPerturbation,
+    "action_rotation": ActionRotationPerturbation,
+    "control_rate": ControlRatePerturbation,
 }
+ROBUSTNESS = tuple(k for k in PERTURBATIONS if k not in EMBODIMENT_PROXIES)  # the paper's 7 LIBERO+ dimensions
 
 
 def make_perturbation(env: gym.Env, spec: PerturbationSpec | str) -> Perturbation:

@@ -1,0 +1,79 @@
+"""`avavla experiment NAME`: regenerate the Meta-World analogue of one table of the paper.
+
+    avavla experiment --list
+    avavla experiment main --scale demo                        # minutes on 2 CPU cores
+    avavla experiment ablation --scale full --seeds 0,1,2      # the real run (MT10)
+    avavla experiment all --scale demo                         # every experiment, in the paper's order
+
+Writes OUT/NAME/results.json, table.md and plots/*.png; datasets, checkpoints and finished cells go
+to the cache (OUT/cache, shared by every experiment), so a killed run continues where it stopped and
+experiments that need the same policy train it once. `avavla report OUT` puts every table together.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="avavla experiment", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("name", nargs="?", help="an experiment (see --list), or 'all'")
+    p.add_argument("--list", action="store_true", help="list the experiments and the paper table each regenerates")
+    p.add_argument("--scale", default="demo", help="demo (minutes on 2 cores) or full (MT10 / MT50, hours)")
+    p.add_argument("--seeds", help="comma-separated training seeds (default: the scale's; seeds: 0,1,2)")
+    p.add_argument("--out", help="results folder (default runs/experiments/<scale>)")
+    p.add_argument("--cache", help="datasets, checkpoints and cells (default OUT/cache)")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    try:
+        seeds = tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise ValueError(f"--seeds {text!r}: expected comma-separated integers like 0,1,2") from None
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"--seeds {text!r}: give distinct non-negative integers")
+    return seeds
+
+
+def list_text() -> str:
+    from avavla.experiments import EXPERIMENTS
+
+    width = max(len(n) for n in EXPERIMENTS)
+    return "\n".join(f"{name:<{width}}  {e.paper_table:<26} {e.title}" for name, e in EXPERIMENTS.items())
+
+
+def cli_main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    from avavla.experiments import EXPERIMENTS, get_scale
+    from avavla.experiments.cache import Cache
+    from avavla.experiments.runner import print_summary, run_experiment
+    from avavla.utils.names import lookup
+
+    if args.list or not args.name:
+        print(list_text())
+        return 0
+    try:
+        scale = get_scale(args.scale)
+        names = list(EXPERIMENTS) if args.name == "all" else [lookup("experiment", args.name, EXPERIMENTS).name]
+        given = parse_seeds(args.seeds) if args.seeds else None
+    except ValueError as exc:
+        raise SystemExit(f"avavla experiment: {exc}") from None
+    out = args.out or f"runs/experiments/{scale.name}"
+    cache = Cache(args.cache or f"{out}/cache", progress=not args.no_progress)
+    for name in names:
+        seeds = given or (scale.seeds_experiment if name == "seeds" else scale.seeds)
+        command = (f"avavla experiment {name} --scale {scale.name} --seeds {','.join(map(str, seeds))} --out {out}"
+                   + (f" --cache {args.cache}" if args.cache else ""))
+        try:
+            results = run_experiment(EXPERIMENTS[name], scale, seeds, out, cache, not args.no_progress, command)
+        except ValueError as exc:
+            raise SystemExit(f"avavla experiment {name}: {exc}") from None
+        print_summary(results)
+        print(f"wrote {out}/{name}/results.json, table.md, plots/")
+    print(f"report: avavla report {out}\nreproduce: avavla experiment {shlex.join(argv)}", file=sys.stderr)
+    return 0

@@ -1,0 +1,46 @@
+"""One tiny scale for every experiment test: a synthetic dataset (no simulator to collect), the tiny
+preset trained for a few steps, 1 evaluation episode of 5 steps. The cache is shared by the whole
+session, so a checkpoint trained for one experiment serves the next, as it does for users."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from avavla.data import make_synthetic_dataset
+from avavla.experiments import SCALES
+from avavla.experiments.cache import Cache
+from avavla.experiments.scale import Suite
+
+TINY_SETS = {"bc.steps": 4, "bc.ckpt_every": 4, "warmup.steps": 2, "warmup.ckpt_every": 2, "ppo.iterations": 1,
+             "ppo.n_envs": 1, "ppo.rollout_steps": 4, "ppo.minibatch_size": 2, "ppo.epochs": 1,
+             "ppo.max_episode_steps": 8, "calibrate.steps": 4, "calibrate.max_batches": 2, "data.val_fraction": 0.5}
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny tensors: extra intra-op threads only contend on a shared 2-core machine."""
+    saved = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(saved)
+
+
+@pytest.fixture(scope="session")
+def tiny_scale(tmp_path_factory):
+    data = make_synthetic_dataset(tmp_path_factory.mktemp("exp_data") / "ds", episodes_per_task=2, tasks=("reach-v3",),
+                                  image_size=64, lengths=(12, 16))
+    return dataclasses.replace(SCALES["demo"], name="tiny", suites=(Suite("reach-v3", 2, TINY_SETS),), eval_episodes=1,
+                               eval_max_steps=5, n_envs=1, taus=(0.5, 1.0), depths=(1, 3),
+                               severities={"lighting": 2.0, "action_noise": 2.0}, proxies={"action_gain": 3.0},
+                               latency_calls=3, latency_warmup=1, frames=40, data_root=str(data))
+
+
+@pytest.fixture(scope="session")
+def out(tmp_path_factory):
+    return tmp_path_factory.mktemp("experiments")
+
+
+@pytest.fixture(scope="session")
+def cache(out):
+    return Cache(out / "cache", progress=False, log=lambda _: None)
