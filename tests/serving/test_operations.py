@@ -82,8 +82,15 @@ def test_throughput_is_logged_periodically(hpolicy, caplog, wait_for):
         with PolicyClient(port=server.bound_port) as client:
             for s in range(3):
                 client.infer(fake_obs(hpolicy.config, seed=s))
-            line = wait_for(lambda: _lines(caplog, "throughput:"), what="a throughput line")[0]
-    assert "requests/s (3 in" in line and "mean batch 1.00" in line
+            # a loaded machine may split the 3 requests over several 0.1 s periods: count over all lines
+            wait_for(lambda: _logged_requests(caplog) == 3, what="throughput lines covering the 3 requests")
+    lines = _lines(caplog, "throughput:")
+    # a batch run in one period can be answered in the next, so only some lines see batch size 1
+    assert all("0 errors" in line for line in lines) and any("mean batch 1.00" in line for line in lines), lines
+
+
+def _logged_requests(caplog) -> int:
+    return sum(int(line.split("(")[1].split(" in")[0]) for line in _lines(caplog, "throughput:"))
 
 
 # ---- (4) authentication, origins, connection and frame limits ----------------------------------
