@@ -26,6 +26,7 @@ def test_t_interval_needs_two_seeds_and_widens_with_spread():
     narrow, wide = t_interval([80.0, 82.0, 81.0]), t_interval([60.0, 100.0, 80.0])
     assert narrow[0] < 81 < narrow[1]
     assert wide[1] - wide[0] > 10 * (narrow[1] - narrow[0])
+    assert t_interval([84.5, 79.0]) == (pytest.approx(46.8, abs=0.1), 100.0)  # a rate's interval stops at 100
 
 
 def test_paired_diff_of_identical_runs_is_zero_and_detects_a_gain():

@@ -55,13 +55,13 @@ def load_run(folder: str | Path) -> Run:
     return Run(path, episodes)
 
 
-def t_interval(values: list[float]) -> tuple[float, float] | None:
-    """95% t-interval of a mean over seeds; None for fewer than 2 values."""
+def t_interval(values: list[float], low: float = 0.0, high: float = 100.0) -> tuple[float, float] | None:
+    """95% t-interval of a mean over seeds, clipped to [low, high] (rates in percent); None for fewer than 2 values."""
     if len(values) < 2:
         return None
     m, s = float(np.mean(values)), float(np.std(values, ddof=1))
     half = T95.get(len(values) - 1, Z95) * s / math.sqrt(len(values))
-    return m - half, m + half
+    return max(low, m - half), min(high, m + half)
 
 
 def paired_diff(a: np.ndarray, b: np.ndarray, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
