@@ -34,6 +34,16 @@ def test_bench_latency_cli_writes_every_figure(tmp_path, capsys):
     assert len(res["batch32"]["exit_depths"]) == 32
     assert set(res["meets_target"]) == {"adaptive_over_direct", "iteration_over_encoder", "dynamic_reduction",
                                         "cot_full_over_adaptive"}
+    load = res["machine"]["load"]
+    assert load["cpu_s"] > 0 and load["wall_s"] > 0 and load["cores"] >= 1 and "machine: load average" in text
+
+
+def test_load_description_says_when_the_machine_was_shared():
+    from avavla.bench.latency import describe_load
+
+    base = {"cores": 2, "wall_s": 10.0, "cpu_s": 9.0, "cpu_over_wall": 0.9, "threads": 1}
+    assert "LOADED" in describe_load(base | {"loadavg_1min_start": 3.5, "loadavg_1min_end": 3.9})
+    assert "quiet" in describe_load(base | {"loadavg_1min_start": 0.2, "loadavg_1min_end": 1.0})
 
 
 def test_unknown_command_suggests_the_nearest(capsys):

@@ -16,6 +16,7 @@ writes a scheduled number of tokens, the templated labels' median length (`token
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
 import time
@@ -238,6 +239,33 @@ def run_benchmark(policy: AVAPolicy, n: int = 200, warmup: int = 20, adaptive_de
                         "device": policy.config.device, "preset": policy.config.preset_name}}
 
 
+class MachineLoad:
+    """Load average and this process's CPU time against wall time over the benchmark: a machine busy with
+    other jobs makes every figure an upper bound, and the report should say so rather than only "MISSED"."""
+
+    def __init__(self):
+        self.wall, self.cpu, self.load = time.perf_counter(), time.process_time(), os.getloadavg()[0]
+
+    @classmethod
+    def start(cls) -> MachineLoad:
+        return cls()
+
+    def stop(self) -> dict:
+        wall, cpu = time.perf_counter() - self.wall, time.process_time() - self.cpu
+        return {"cores": os.cpu_count() or 1, "loadavg_1min_start": self.load, "loadavg_1min_end": os.getloadavg()[0],
+                "wall_s": wall, "cpu_s": cpu, "cpu_over_wall": cpu / max(wall, 1e-9), "threads": torch.get_num_threads()}
+
+
+def describe_load(load: dict) -> str:
+    peak = max(load["loadavg_1min_start"], load["loadavg_1min_end"])
+    busy = peak > load["cores"] - 0.5  # the benchmark itself adds about one to the load average
+    verdict = ("LOADED: other jobs shared the cores, so the times are upper bounds and a MISSED target may be the "
+               "machine's" if busy else "quiet: no other job competed for the cores")
+    return (f"machine: load average {load['loadavg_1min_start']:.2f} -> {load['loadavg_1min_end']:.2f} on "
+            f"{load['cores']} cores; this process used {load['cpu_s']:.1f} s CPU in {load['wall_s']:.1f} s wall "
+            f"({load['cpu_over_wall']:.2f} of {load['threads']} threads); {verdict}")
+
+
 def format_report(res: dict, command: str) -> str:
     lines = ["batch 1 (policy.infer, numpy in/out)",
              f"{'mode':<17} {'steps':>6} {'mean ms':>8} {'p50 ms':>8} {'p90 ms':>8} {'Hz':>8} {'p50 x direct':>13}"]
@@ -268,6 +296,8 @@ def format_report(res: dict, command: str) -> str:
                  f"the reasoning stage ({100 * b['reasoning_latency_reduction_from_means']:.1f}% from the means over "
                  f"calls), {100 * b['e2e_latency_reduction']:.1f}% end to end (makespan x{b['makespan_ratio']:.2f})")
     lines.append("\ntargets: " + ", ".join(f"{k} {'met' if v else 'MISSED'}" for k, v in res["meets_target"].items()))
+    if "load" in res["machine"]:
+        lines.append(describe_load(res["machine"]["load"]))
     lines.append(f"reproduce: {command}")
     return "\n".join(lines)
 
@@ -297,8 +327,10 @@ def cli_main(argv: list[str]) -> int:
         raise SystemExit(f"avavla bench latency: --policy {args.policy} is a CoT baseline; pass AVA-VLA's checkpoint "
                          f"as --policy and the CoT one as --cot")
     cot = CoTPolicy.from_pretrained(args.cot, **overrides) if args.cot else None
+    load = MachineLoad.start()
     res = run_benchmark(policy, args.n, args.warmup, args.adaptive_depth, trained_gate=bool(args.policy), cot=cot,
                         cot_tokens=args.cot_tokens)
+    res["machine"]["load"] = load.stop()
     return emit(res, "latency", argv, format_report, args.json)
 
 
