@@ -18,12 +18,9 @@ TINY_SETS = {"bc.steps": 4, "bc.ckpt_every": 4, "warmup.steps": 2, "warmup.ckpt_
 
 
 @pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny tensors: extra intra-op threads only contend on a shared 2-core machine."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
+def _one_thread(one_thread):
+    """Every experiment test runs on one torch thread (the fixture in tests/conftest.py)."""
     yield
-    torch.set_num_threads(saved)
 
 
 @pytest.fixture(scope="session")
