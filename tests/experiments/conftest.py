@@ -5,7 +5,6 @@ session, so a checkpoint trained for one experiment serves the next, as it does 
 import dataclasses
 
 import pytest
-import torch
 
 from avavla.data import make_synthetic_dataset
 from avavla.experiments import SCALES
