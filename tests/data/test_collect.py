@@ -106,6 +106,8 @@ def test_a_dataset_made_with_other_settings_is_an_error_not_done(tmp_path, monke
         collect(_cfg(tmp_path, suite="reach", cameras=("corner2", "behindGripper"), image_size=32))
     with pytest.raises(ValueError, match="hold_steps 0 there, 10 asked"):  # demos that end at success
         collect(_cfg(tmp_path, cameras=("corner2",), hold_steps=10))
+    with pytest.raises(ValueError, match="action_noise 0.0 there, 0.3 asked"):  # clean demos, DART asked
+        collect(_cfg(tmp_path, cameras=("corner2",), action_noise=0.3))
     argv = [
         "--suite",
         "reach,push",

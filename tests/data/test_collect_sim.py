@@ -65,3 +65,25 @@ def test_hold_steps_record_the_expert_after_success():
     assert final_gap < np.linalg.norm(short.frames["observation.state"][-1, :3] - goal)  # closer than at success
     with pytest.raises(ValueError, match="hold_steps=-1"):
         CollectConfig(suite="reach", out="x", hold_steps=-1)
+
+
+@pytest.mark.sim
+def test_action_noise_executes_noisy_actions_and_records_the_experts_labels():
+    from avavla.data.expert import make_expert, run_expert_episode
+    from avavla.envs import EnvConfig, make_env
+
+    env = make_env(EnvConfig(task="reach-v3", cameras=(), max_steps=300))
+    clean, _ = run_expert_episode(env, make_expert("reach-v3"), seed=3, max_steps=300)
+    noisy, ok = run_expert_episode(env, make_expert("reach-v3"), seed=3, max_steps=300, action_noise=0.5)
+    again, _ = run_expert_episode(env, make_expert("reach-v3"), seed=3, max_steps=300, action_noise=0.5)
+    assert ok and noisy.frames["next.success"][-1]  # the expert still gets there
+    np.testing.assert_array_equal(noisy.frames["action"], again.frames["action"])  # noise drawn from the seed
+    assert not np.array_equal(noisy.frames["observation.state"][1:6], clean.frames["observation.state"][1:6])
+    # every recorded label is what the expert asks in the (perturbed) state it was in, not the executed action
+    expert = make_expert("reach-v3")
+    relabel = np.stack([np.clip(expert.get_action(s), -1, 1) for s in noisy.frames["label.full_state"]])
+    np.testing.assert_allclose(noisy.frames["action"], relabel, atol=1e-6)
+    executed = np.diff(noisy.frames["observation.state"][:, :3], axis=0)  # the hand moved off the labels' path
+    assert np.abs(executed / 0.01 - noisy.frames["action"][:-1, :3]).mean() > 0.1
+    with pytest.raises(ValueError, match="action_noise=1.5"):
+        CollectConfig(suite="reach", out="x", action_noise=1.5)

@@ -46,6 +46,9 @@ class CollectConfig:
     # expert steps recorded after the first success: demos that end at success (the default, 0) never
     # show the policy how to close the last centimetres and stay there
     hold_steps: int = 0
+    # DART: Gaussian noise (std, in the env's [-1, 1] action units) added to the executed action while
+    # the recorded label stays the expert's; the demos then show how to get back onto the path
+    action_noise: float = 0.0
     overwrite: bool = False  # replace an existing complete dataset at `out`
     progress: bool = True  # show a progress bar
 
@@ -67,6 +70,8 @@ class CollectConfig:
                 raise ValueError(f"{name}={getattr(self, name)} must be >= 1")
         if self.workers < 0 or self.seed < 0 or self.hold_steps < 0:
             raise ValueError(f"workers={self.workers}, seed={self.seed} and hold_steps={self.hold_steps} must be >= 0")
+        if not 0.0 <= self.action_noise <= 1.0:
+            raise ValueError(f"action_noise={self.action_noise} must be in [0, 1] (std in [-1, 1] action units)")
         if self.episodes_per_task * self.max_attempts > SEEDS_PER_RUN:
             raise ValueError(
                 f"episodes_per_task={self.episodes_per_task} x max_attempts={self.max_attempts} > {SEEDS_PER_RUN} "
@@ -134,7 +139,7 @@ def run_slot(slot: Slot, cfg: CollectConfig, work: Path) -> dict:
     frames, failed = 0, []
     for attempt in range(cfg.max_attempts):
         seed = collection_seed(cfg.seed, slot.index, attempt, cfg.max_attempts)
-        episode, success = run_expert_episode(env, expert, seed, cfg.max_steps, cfg.hold_steps)
+        episode, success = run_expert_episode(env, expert, seed, cfg.max_steps, cfg.hold_steps, cfg.action_noise)
         frames += episode.length
         if success:
             episode.meta.update(attempts=attempt + 1, failed_seeds=json.dumps(failed))
@@ -226,6 +231,8 @@ def dataset_differences(out: Path, cfg: CollectConfig) -> list[str]:
         differ.append(f"{made['episodes_per_task']} episodes per task there, {cfg.episodes_per_task} asked")
     if made.get("hold_steps", 0) != cfg.hold_steps:  # datasets made before the option ended at success
         differ.append(f"hold_steps {made.get('hold_steps', 0)} there, {cfg.hold_steps} asked")
+    if made.get("action_noise", 0.0) != cfg.action_noise:
+        differ.append(f"action_noise {made.get('action_noise', 0.0)} there, {cfg.action_noise} asked")
     return differ
 
 
@@ -371,6 +378,12 @@ def parse_args(argv: list[str]) -> CollectConfig:
         default=defaults["hold_steps"].default,
         help="expert steps recorded after the first success (default 0: demos end at success)",
     )
+    p.add_argument(
+        "--action-noise",
+        type=float,
+        default=defaults["action_noise"].default,
+        help="DART: std of Gaussian noise on the executed expert action; frames keep the clean label (default 0)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace a complete dataset at --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
@@ -405,6 +418,7 @@ def parse_args(argv: list[str]) -> CollectConfig:
         max_attempts=a.max_attempts,
         max_steps=a.max_steps,
         hold_steps=a.hold_steps,
+        action_noise=a.action_noise,
         overwrite=a.overwrite,
         progress=not a.no_progress,
     )

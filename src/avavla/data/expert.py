@@ -49,9 +49,17 @@ def expert_target(expert, full_state: np.ndarray) -> np.ndarray:
     return np.asarray(full_state[36:39], np.float64)
 
 
-def run_expert_episode(env, expert, seed: int, max_steps: int, hold_steps: int = 0) -> tuple[Episode, bool]:
+def run_expert_episode(
+    env, expert, seed: int, max_steps: int, hold_steps: int = 0, action_noise: float = 0.0
+) -> tuple[Episode, bool]:
     """Roll the expert out from `env.reset(seed=seed)` until success (and `hold_steps` more steps of
-    the expert after it: an env made with terminate_on_success=False) or `max_steps`."""
+    the expert after it: an env made with terminate_on_success=False) or `max_steps`.
+
+    action_noise > 0 is DART (Laskey et al. 2017): the env executes the expert's action plus
+    N(0, action_noise^2) per dimension (clipped to [-1, 1]) while the frame records the expert's
+    clean action, so the demonstrations visit states off the expert's path and label each with
+    the correction back to it. The noise is drawn from the episode's seed."""
+    noise = np.random.default_rng([int(seed), 0xDA27]) if action_noise > 0 else None
     obs, info = env.reset(seed=seed)
     image_keys = [k for k in obs if k.startswith(IMAGE_PREFIX)]
     rec: dict[str, list] = {k: [] for k in (*image_keys, STATE_KEY, "action", "full", "target", "reward", "success")}
@@ -68,7 +76,11 @@ def run_expert_episode(env, expert, seed: int, max_steps: int, hold_steps: int =
         rec["action"].append(action)
         rec["full"].append(full)
         rec["target"].append(target)
-        obs, reward, terminated, truncated, info = env.step(action)
+        executed = action
+        if noise is not None:
+            executed = np.clip(action + action_noise * noise.standard_normal(action.shape), -1.0, 1.0)
+            executed = executed.astype(np.float32)
+        obs, reward, terminated, truncated, info = env.step(executed)
         rec["reward"].append(reward)
         rec["success"].append(bool(info["success"]))
         held += success  # steps recorded after the first success
