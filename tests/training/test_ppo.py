@@ -327,3 +327,18 @@ def test_grouped_rollouts_share_a_seed_and_train_on_informative_episodes(tmp_pat
     metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg)
     assert metrics["charts/trained_steps_fraction"] == 1.0 and "losses/approx_kl" in metrics
     assert not torch.equal(before, policy.model.reasoning_policy.mean.weight)
+
+
+def test_action_log_std_sets_the_rollout_noise_of_a_fresh_stage_only():
+    from avavla.training.ppo import set_action_log_std
+
+    policy = tiny_policy()
+    set_action_log_std(policy, PPOConfig())  # None: the checkpoint's sigma stays
+    assert policy.model.action_head.log_std.detach().tolist() == [-1.0] * policy.config.action_dim
+    set_action_log_std(policy, PPOConfig(rollout_actions="sample", action_log_std=-2.5))
+    assert policy.model.action_head.log_std.detach().tolist() == [-2.5] * policy.config.action_dim
+    assert policy.model.action_head.log_std.requires_grad  # PPO may still move it
+    with pytest.raises(ValueError, match="action_log_std"):
+        PPOConfig(action_log_std=3.0)
+    with pytest.raises(ValueError, match="action_head='gaussian'"):
+        set_action_log_std(AVAPolicy(AVAConfig.preset("tiny", action_head="bins")), PPOConfig(action_log_std=-2.0))

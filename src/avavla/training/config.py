@@ -104,6 +104,10 @@ class PPOConfig:
     # "mean": the action evaluation executes, exploring through u only (DPPO / ReinFlow); "sample":
     # chunks from the Gaussian head, whose sigma BC does not fit
     rollout_actions: str = "mean"  # rollout chunks: the action head's "mean" or a "sample" from its Gaussian
+    # "sample": the action head's log sigma at the start of Stage 3 (None keeps the checkpoint's; BC never
+    # fits it, and its initial -1, sigma 0.37 in normalised units, halves BC's success). With "mean" the
+    # rollouts of one seed barely differ (u moves the action little), so grouped advantages see no contrast
+    action_log_std: float | None = None
     minibatch_size: int = 64  # decision sequences (control steps) per minibatch
     epochs: int = 4  # passes over each rollout
     grad_clip: float = 1.0  # global grad-norm clip
@@ -125,6 +129,8 @@ class PPOConfig:
     torch_threads: int = 1  # CPU intra-op threads during Stage 3 (0: torch's default); see ppo.run_ppo
 
     def __post_init__(self):
+        if self.action_log_std is not None and not -7.0 <= self.action_log_std <= 1.0:
+            raise ValueError(f"ppo.action_log_std={self.action_log_std}: expected None or a log sigma in [-7, 1]")
         if self.advantage == "grouped" and (self.group_size < 2 or self.n_envs % self.group_size):
             raise ValueError(
                 f"advantage='grouped' needs group_size >= 2 dividing n_envs; got group_size="

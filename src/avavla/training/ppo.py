@@ -227,6 +227,17 @@ def _cycle(demos: Iterable[dict]) -> Iterator[dict]:
             raise ValueError("demos yielded no batch")
 
 
+def set_action_log_std(policy: AVAPolicy, cfg: PPOConfig) -> None:
+    """Start Stage 3 from cfg.action_log_std (a fresh run only: a resumed one keeps what PPO learnt)."""
+    if cfg.action_log_std is None:
+        return
+    head = policy.model.action_head
+    if head.kind != "gaussian":
+        raise ValueError(f"ppo.action_log_std needs model.action_head='gaussian', not {head.kind!r}")
+    with torch.no_grad():
+        head.log_std.fill_(cfg.action_log_std)
+
+
 def run_ppo(
     policy: AVAPolicy,
     cfg: PPOConfig,
@@ -250,6 +261,8 @@ def run_ppo(
     with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
         optimizers, params = make_optimizers(policy, cfg)
         start = run.resume(optimizers) if status else 0
+        if not status:
+            set_action_log_std(policy, cfg)
         # every rank was seeded alike for identical weights, and a resume restores rank 0's RNG:
         # reseed so each rank (and each resumed segment) samples its own u and action noise
         torch.manual_seed(run.rank_seed + 7919 * start)
