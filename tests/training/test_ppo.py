@@ -339,6 +339,9 @@ def test_action_log_std_sets_the_rollout_noise_of_a_fresh_stage_only():
     assert policy.model.action_head.log_std.detach().tolist() == [-2.5] * policy.config.action_dim
     assert policy.model.action_head.log_std.requires_grad  # PPO may still move it
     with pytest.raises(ValueError, match="action_log_std"):
-        PPOConfig(action_log_std=3.0)
+        PPOConfig(rollout_actions="sample", action_log_std=3.0)
+    with pytest.raises(ValueError, match="rollout_actions=sample"):  # mean rollouts never use the sigma
+        PPOConfig(action_log_std=-2.0)
+    bins = AVAPolicy(AVAConfig.preset("tiny", action_head="bins"))
     with pytest.raises(ValueError, match="action_head='gaussian'"):
-        set_action_log_std(AVAPolicy(AVAConfig.preset("tiny", action_head="bins")), PPOConfig(action_log_std=-2.0))
+        set_action_log_std(bins, PPOConfig(rollout_actions="sample", action_log_std=-2.0))

@@ -131,6 +131,11 @@ class PPOConfig:
     def __post_init__(self):
         if self.action_log_std is not None and not -7.0 <= self.action_log_std <= 1.0:
             raise ValueError(f"ppo.action_log_std={self.action_log_std}: expected None or a log sigma in [-7, 1]")
+        if self.action_log_std is not None and self.rollout_actions != "sample":
+            raise ValueError(
+                f"ppo.action_log_std={self.action_log_std} sets the sigma of sampled actions, but "
+                f"rollout_actions={self.rollout_actions!r} executes the mean; add --set ppo.rollout_actions=sample"
+            )
         if self.advantage == "grouped" and (self.group_size < 2 or self.n_envs % self.group_size):
             raise ValueError(
                 f"advantage='grouped' needs group_size >= 2 dividing n_envs; got group_size="
