@@ -199,21 +199,20 @@ def report_plots(run_dir: Path, folder: Path) -> list[Path] | None:
         for label, sub in EVALS
         if (run_dir / sub / "eval_info.json").is_file()
     ]
-    folder.mkdir(parents=True, exist_ok=True)
-    copies = []
-    for path in plot_run(run_dir, evals):
-        shutil.copyfile(path, folder / path.name)
-        copies.append(folder / path.name)
-    return copies
+    return copy_into(plot_run(run_dir, evals), folder)
 
 
 def report_videos(source: Path, folder: Path) -> list[Path]:
     """The evaluation's mp4s copied into the report folder (a report that travels keeps its videos)."""
+    return copy_into(sorted(source.glob("*.mp4")), folder)
+
+
+def copy_into(paths: list[Path], folder: Path) -> list[Path]:
+    """Copy each file into `folder` under its own name; the copies' paths, in order."""
     folder.mkdir(parents=True, exist_ok=True)
-    copies = []
-    for video in sorted(source.glob("*.mp4")):
-        shutil.copyfile(video, folder / video.name)
-        copies.append(folder / video.name)
+    copies = [folder / path.name for path in paths]
+    for path, copy in zip(paths, copies):
+        shutil.copyfile(path, copy)
     return copies
 
 

@@ -229,10 +229,10 @@ def dataset_differences(out: Path, cfg: CollectConfig) -> list[str]:
         differ.append(f"image size {sizes[0] if len(sizes) == 1 else sizes} there, {cfg.image_size} asked")
     if made.get("episodes_per_task", cfg.episodes_per_task) != cfg.episodes_per_task:
         differ.append(f"{made['episodes_per_task']} episodes per task there, {cfg.episodes_per_task} asked")
-    if made.get("hold_steps", 0) != cfg.hold_steps:  # datasets made before the option ended at success
-        differ.append(f"hold_steps {made.get('hold_steps', 0)} there, {cfg.hold_steps} asked")
-    if made.get("action_noise", 0.0) != cfg.action_noise:
-        differ.append(f"action_noise {made.get('action_noise', 0.0)} there, {cfg.action_noise} asked")
+    # datasets made before these options ended at success and ran the expert's clean actions
+    for name, before in (("hold_steps", 0), ("action_noise", 0.0)):
+        if made.get(name, before) != getattr(cfg, name):
+            differ.append(f"{name} {made.get(name, before)} there, {getattr(cfg, name)} asked")
     return differ
 
 

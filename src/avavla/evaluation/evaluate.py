@@ -114,11 +114,11 @@ def run_batch(
     frames: dict[int, list[np.ndarray]] = {i: [] for i in record if video_key}
 
     def film() -> None:  # the envs' render(): the first camera at EnvConfig.video_size (256 px by default)
-        if frames:
+        filming = [i for i in frames if not done[i]]
+        if filming:  # no render once every recorded episode has ended
             images = venv.call("render")
-            for i in frames:
-                if not done[i]:
-                    frames[i].append(images[i])
+            for i in filming:
+                frames[i].append(images[i])
 
     film()
     for _ in range(max_steps):
