@@ -178,6 +178,28 @@ def test_command_line_flags(tmp_path):
     assert (cfg.episodes_per_task, cfg.workers, cfg.image_size, cfg.seed) == (2, 0, 32, 3)
 
 
+def test_config_file_gives_the_defaults_and_flags_win(tmp_path):
+    config = tmp_path / "mt.json"
+    config.write_text(
+        json.dumps(
+            {
+                "preset": "small",
+                "suite": "reach",
+                "data": {"root": str(tmp_path / "d"), "action_noise": 0.3},
+                "model": {"cameras": ["corner2"], "image_size": 32},
+            }
+        )
+    )
+    cfg = collect_mod.parse_args(["--config", str(config), "--workers", "0"])
+    assert (cfg.tasks, cfg.out, cfg.cameras, cfg.image_size) == (["reach-v3"], str(tmp_path / "d"), ("corner2",), 32)
+    assert cfg.action_noise == 0.3  # the recipe's DART noise travels with the config
+    assert collect_mod.parse_args(["--config", str(config), "--action-noise", "0"]).action_noise == 0.0
+    assert collect_mod.parse_args(["--out", str(tmp_path / "e")]).action_noise == 0.0  # no config: clean demos
+    config.write_text(json.dumps({"preset": "small", "data": {"action_noise": -1}}))
+    with pytest.raises(ValueError, match="action_noise"):
+        collect_mod.parse_args(["--config", str(config)])
+
+
 # ---- only what collect made is reused or deleted (issue 10) -------------------------------------
 
 

@@ -360,8 +360,8 @@ def parse_args(argv: list[str]) -> CollectConfig:
     p = argparse.ArgumentParser(prog="avavla collect", description=__doc__.split("\n\n")[0])
     p.add_argument(
         "--config",
-        help="a training config (configs/mt10.json): its suite, data.root, cameras and "
-        "image size are the defaults of --suite, --out, --cameras, --image-size",
+        help="a training config (configs/mt10.json): its suite, data.root, cameras, image size and "
+        "data.action_noise are the defaults of --suite, --out, --cameras, --image-size, --action-noise",
     )
     p.add_argument("--suite", help=f"suite, group, task or comma list (default {defaults['suite'].default})")
     p.add_argument("--episodes-per-task", type=int, default=defaults["episodes_per_task"].default)
@@ -381,8 +381,8 @@ def parse_args(argv: list[str]) -> CollectConfig:
     p.add_argument(
         "--action-noise",
         type=float,
-        default=defaults["action_noise"].default,
-        help="DART: std of Gaussian noise on the executed expert action; frames keep the clean label (default 0)",
+        help="DART: std of Gaussian noise on the executed expert action; frames keep the clean label "
+        f"(default {defaults['action_noise'].default})",
     )
     p.add_argument("--overwrite", action="store_true", help="replace a complete dataset at --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -392,6 +392,7 @@ def parse_args(argv: list[str]) -> CollectConfig:
         "out": None,
         "cameras": ",".join(defaults["cameras"].default),
         "image_size": defaults["image_size"].default,
+        "action_noise": defaults["action_noise"].default,
     }
     if a.config:
         from avavla.training.config import TrainConfig
@@ -402,6 +403,7 @@ def parse_args(argv: list[str]) -> CollectConfig:
             "out": train.data.root,
             "cameras": ",".join(train.model.cameras),
             "image_size": train.model.image_size,
+            "action_noise": train.data.action_noise,
         }
     given = {k: getattr(a, k) for k in base if getattr(a, k) is not None}
     v = base | given
@@ -418,7 +420,7 @@ def parse_args(argv: list[str]) -> CollectConfig:
         max_attempts=a.max_attempts,
         max_steps=a.max_steps,
         hold_steps=a.hold_steps,
-        action_noise=a.action_noise,
+        action_noise=v["action_noise"],
         overwrite=a.overwrite,
         progress=not a.no_progress,
     )

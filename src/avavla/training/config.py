@@ -40,10 +40,15 @@ class DataConfig:
     # {"observation.image": "observation.images.corner2"}
     rename_map: dict[str, str] = field(default_factory=dict)
     resize_images: bool = False  # bring every camera to model.image_size as it is decoded (else sizes must match)
+    # DART noise `avavla collect --config` collects data.root with (its --action-noise: noisy executed expert
+    # actions, clean labels); training reads whatever data.root holds
+    action_noise: float = 0.0
 
     def __post_init__(self):
         if self.sampling not in SAMPLING:
             raise ValueError(f"data.sampling={self.sampling!r}; expected one of {list(SAMPLING)}")
+        if not self.action_noise >= 0.0:
+            raise ValueError(f"data.action_noise={self.action_noise}; expected a std >= 0 (0: clean demonstrations)")
 
 
 @dataclass
