@@ -22,7 +22,9 @@ def test_demo_tiny_end_to_end(tmp_path, capsys):
         "--no-progress",
     ]
     assert main(argv) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
+    assert "%|" not in captured.err, "--no-progress drew a progress bar"  # tqdm's bar: "40%|####      | 2/5"
     assert "BC only" in out and "AVA-VLA" in out and "reproduce: avavla demo" in out
     report = json.loads((tmp_path / "report" / "report.json").read_text())
     assert report["config"]["tasks"] == "reach-v3" and report["config"]["eval_episodes"] == 2

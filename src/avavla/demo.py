@@ -84,7 +84,9 @@ def collect_data(cfg: DemoConfig, root: Path, image_size: int, cameras: tuple[st
     )
 
 
-def evaluate_checkpoint(path: Path, cfg: DemoConfig, out: Path, fixed_depth: bool = False, n_videos: int = 0) -> dict:
+def evaluate_checkpoint(
+    path: Path, cfg: DemoConfig, out: Path, fixed_depth: bool = False, n_videos: int = 0, progress: bool = True
+) -> dict:
     """Success per task; fixed_depth runs the depth the policy was trained at (a BC policy has no gate).
     The first `n_videos` episodes (breadth-first over tasks) go to out/videos as 256 px mp4s."""
     from avavla.envs import EnvConfig
@@ -105,6 +107,7 @@ def evaluate_checkpoint(path: Path, cfg: DemoConfig, out: Path, fixed_depth: boo
         out_dir=out,
         env_cfg=env_cfg,
         n_videos=n_videos,
+        progress=progress,
     )
     return {
         "per_task": {t: r["pc_success"] for t, r in task_metrics(res).items()},
@@ -170,9 +173,13 @@ def run_demo(cfg: DemoConfig, progress: bool = True) -> dict:
         "config": asdict(cfg),
         "seconds": seconds,
         "eval": {
-            "bc": evaluate_checkpoint(out / "bc" / "policy", cfg, out / "eval_bc", fixed_depth=True),
+            "bc": evaluate_checkpoint(out / "bc" / "policy", cfg, out / "eval_bc", fixed_depth=True, progress=progress),
             "full": evaluate_checkpoint(
-                out / "calibrate" / "policy", cfg, out / "eval_full", n_videos=len(resolve_suite(cfg.tasks))
+                out / "calibrate" / "policy",
+                cfg,
+                out / "eval_full",
+                n_videos=len(resolve_suite(cfg.tasks)),
+                progress=progress,
             ),
         },
         "latency": latency(out / "calibrate" / "policy"),
