@@ -100,4 +100,17 @@ def test_full_scale_recipes_are_the_config_files(suite):
     theirs = TrainConfig.load(path)
     drop = lambda c: {k: v for k, v in dataclasses.asdict(c).items() if k not in ("out_dir", "data")}  # noqa: E731
     assert drop(ours) == drop(theirs)
-    assert ours.data.val_fraction == theirs.data.val_fraction
+    for name in ("val_fraction", "sampling", "action_noise"):  # the data recipe, not its paths
+        assert getattr(ours.data, name) == getattr(theirs.data, name), name
+
+
+def test_collection_takes_the_recipes_dart_noise_and_is_another_dataset(tmp_path, monkeypatch):
+    import avavla.data.collect as collect_mod
+
+    made = []
+    monkeypatch.setattr(collect_mod, "collect", lambda cfg: made.append(cfg))  # record, do not simulate
+    cache = Cache(tmp_path, log=lambda msg: None)
+    clean = cache.collected("reach-v3", 2, 32, ("corner2",), 0)
+    dart = cache.collected("reach-v3", 2, 32, ("corner2",), 0, action_noise=0.3)
+    assert [c.action_noise for c in made] == [0.0, 0.3]
+    assert clean[0] != dart[0] and clean[1] != dart[1]  # its own folder and its own checkpoint identity

@@ -99,9 +99,16 @@ class Cache:
 
     # ------------------------------------------------------------------ data
     def collected(
-        self, suite: str, episodes_per_task: int, image_size: int, cameras: tuple[str, ...], workers: int
+        self,
+        suite: str,
+        episodes_per_task: int,
+        image_size: int,
+        cameras: tuple[str, ...],
+        workers: int,
+        action_noise: float = 0.0,
     ) -> tuple[Path, dict]:
-        """Expert demonstrations of `suite` (collected once), and their identity for checkpoint keys."""
+        """Expert demonstrations of `suite` (collected once; `action_noise`: DART, collect --action-noise),
+        and their identity for checkpoint keys."""
         from avavla.data.collect import CollectConfig, collect
 
         cfg = CollectConfig(
@@ -110,6 +117,7 @@ class Cache:
             image_size=image_size,
             cameras=tuple(cameras),
             workers=workers,
+            action_noise=action_noise,
             progress=self.progress,
             out="",
         )

@@ -73,19 +73,25 @@ class Context:
         if r.policy != "ava":
             cfg = cfg.with_policy(r.policy)
         cfg = replace_fields(cfg, {**suite.sets, **dict(r.sets), "suite": suite.suite, "seed": seed})
-        root, _ = self.dataset(suite, cfg.model)
+        root, _ = self.dataset(suite, cfg)
         return replace_fields(cfg, {"data.root": str(root)})
 
-    def dataset(self, suite: Suite | None = None, model=None) -> tuple[Path, dict]:
-        """(root, identity) of the suite's demonstrations: the scale's data_root, else a collection."""
+    def dataset(self, suite: Suite | None = None, cfg=None) -> tuple[Path, dict]:
+        """(root, identity) of the suite's demonstrations: the scale's data_root, else a collection with the
+        cameras, image size and DART noise (data.action_noise) of the suite's training config `cfg`."""
         suite = suite or self.scale.suite
         if suite.suite not in self._data:
             if self.scale.data_root and suite is self.scale.suite:
                 self._data[suite.suite] = self.cache.given(self.scale.data_root)
             else:
-                model = model or self.train_config("full", self.seeds[0], suite).model
+                cfg = cfg or self.train_config("full", self.seeds[0], suite)
                 self._data[suite.suite] = self.cache.collected(
-                    suite.suite, suite.episodes_per_task, model.image_size, model.cameras, self.scale.collect_workers
+                    suite.suite,
+                    suite.episodes_per_task,
+                    cfg.model.image_size,
+                    cfg.model.cameras,
+                    self.scale.collect_workers,
+                    action_noise=cfg.data.action_noise,
                 )
         return self._data[suite.suite]
 
