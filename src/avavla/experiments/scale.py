@@ -37,7 +37,9 @@ DEMO_SETS = {
 MT10_SETS = {
     "model.cameras": ("corner2", "behindGripper"),
     "data.val_fraction": 0.1,
-    "bc.steps": 5000,
+    "data.sampling": "tasks",  # with DART demonstrations: MT10 83.3% -> 88.3% over 3 seeds (docs/results.md)
+    "data.action_noise": 0.3,
+    "bc.steps": 8000,
     "bc.ckpt_every": 500,
     "warmup.steps": 500,
     "warmup.ckpt_every": 250,
