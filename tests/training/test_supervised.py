@@ -203,10 +203,11 @@ def test_recipe_files_load_on_top_of_their_preset(suite):
 
     path = Path(__file__).parents[2] / "configs" / f"{suite}.json"
     cfg = TrainConfig.load(path)
-    assert cfg.suite == suite and cfg.preset == "small" and cfg.data.root == f"data/{suite}"
+    assert cfg.suite == suite and cfg.preset == "small" and cfg.data.root == f"data/{suite}_dart0.3"
     assert cfg.ppo.bc_coef == TrainConfig.preset_config("small").ppo.bc_coef  # unnamed fields: the preset's
     collect = parse_args(["--config", str(path)])  # `avavla collect --config` records what the model reads
     assert collect.cameras == cfg.model.cameras and collect.out == cfg.data.root and collect.suite == suite
+    assert collect.action_noise == cfg.data.action_noise == 0.3  # the recipe's demonstrations are DART
 
 
 def test_resume_leaves_no_duplicate_steps_in_the_log(dataset, tmp_path, monkeypatch):
