@@ -71,3 +71,24 @@ def test_cli_reads_lerobot_schema_beside_the_old_dict_form(tmp_path, capsys):
     (new / "eval_info.json").write_text(json.dumps({"per_task": [entry]}))
     assert cli_main([f"old={old}", f"new={new}"]) == 0
     assert "| new | 4 | 100.0" in capsys.readouterr().out
+
+
+def test_cli_adds_reasoning_and_latency_columns_when_evaluations_report_them(tmp_path, capsys):
+    bc = write_eval(tmp_path / "bc", {"reach-v3": [1, 0]})
+    runs = []
+    for name, steps, control, p50 in (("s0", 1.0, 30, 2.0), ("s1", 4.0, 10, 4.0)):
+        folder = write_eval(tmp_path / name, {"reach-v3": [1, 1]})
+        info = json.loads((tmp_path / name / "eval_info.json").read_text())
+        info["ava"] = {
+            "mean_reasoning_steps": steps,
+            "control_steps": control,
+            "reasoning_unit": "iterations",
+            "latency_ms": {"p50": p50},
+        }
+        (tmp_path / name / "eval_info.json").write_text(json.dumps(info))
+        runs.append(folder)
+    assert cli_main([f"bc={bc},{bc}", f"gate={runs[0]},{runs[1]}"]) == 0
+    out = capsys.readouterr().out
+    assert "reasoning / step" in out
+    assert "| bc | 4 | 50.0" in out and "| - | - |" in out  # BC reports no reasoning
+    assert "| 1.75 iterations | 3.00 |" in out  # weighted by control steps: (30 * 1 + 10 * 4) / 40

@@ -60,3 +60,22 @@ def test_plot_writes_a_png_per_stage_calibration_and_success(tmp_path, capsys):
 def test_plot_refuses_a_folder_without_a_log(tmp_path, capsys):
     assert cli_main([str(tmp_path)]) == 2
     assert "no log.jsonl" in capsys.readouterr().err
+
+
+def test_plot_draws_the_frontier_of_evaluations_that_report_reasoning(tmp_path):
+    write_run(tmp_path)
+    folders = []
+    for tau, steps, ok in ((0.1, 1.2, [True, False]), (0.9, 4.5, [True, True]), (None, None, [False, True])):
+        folder = tmp_path / f"ev{tau}"
+        folder.mkdir()
+        info = {"per_task": {"reach-v3": {"successes": ok, "seeds": [10_000, 10_001]}}}
+        if steps is not None:  # the last one is a BC evaluation: no reasoning, not a point
+            info["ava"] = {"mean_reasoning_steps": steps, "reasoning_unit": "iterations", "control_steps": 10}
+        (folder / "eval_info.json").write_text(json.dumps(info))
+        folders.append(f"tau{tau}={folder}")
+    assert cli_main([str(tmp_path), "--evals", *folders]) == 0
+    data = (tmp_path / "plots" / "frontier.png").read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    (tmp_path / "plots" / "frontier.png").unlink()
+    assert cli_main([str(tmp_path), "--evals", folders[0], folders[2]]) == 0  # one point: no frontier drawn
+    assert not (tmp_path / "plots" / "frontier.png").exists()

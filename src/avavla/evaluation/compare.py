@@ -7,7 +7,10 @@ trust when training seeds differ. Every row after the first is compared with the
 same episodes: folder i of a row is paired with folder i of the baseline, episode by episode
 (same task, same episode seed), and the difference gets a paired bootstrap interval over those
 episode pairs. Rows whose episodes do not match the baseline's are refused rather than compared
-unpaired.
+unpaired. When evaluations report reasoning (AVA-VLA, CoT), two columns follow: reasoning per control
+step (iterations or tokens, averaged over the row's control steps) and the policy's p50 milliseconds
+per call inside the evaluation loop (one batch of the eval's envs, under whatever else ran: a
+side-by-side latency comes from `avavla bench latency`). A tau sweep is one row per `--tau`.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ class Run:
 
     path: Path
     episodes: dict[tuple[str, int], int]
+    reasoning: dict | None = None  # eval_info's "ava": mean_reasoning_steps, control_steps, latency_ms, ...
 
     @property
     def rate(self) -> float:
@@ -55,7 +59,20 @@ def load_run(folder: str | Path) -> Run:
         raise ValueError(f"{path}: not an eval_info.json written by `avavla eval` ({exc})") from None
     if not episodes:
         raise ValueError(f"{path}: holds no episodes")
-    return Run(path, episodes)
+    ava = info.get("ava") if isinstance(info, dict) else None
+    return Run(path, episodes, ava if isinstance(ava, dict) and "mean_reasoning_steps" in ava else None)
+
+
+def reasoning_cells(runs: list[Run]) -> list[str]:
+    """[reasoning per control step, p50 ms per policy call] of a row, "-" where its evaluations report none."""
+    told = [r.reasoning for r in runs if r.reasoning]
+    if len(told) < len(runs):
+        return ["-", "-"]
+    weights = [max(int(a.get("control_steps") or 0), 1) for a in told]
+    mean = sum(w * float(a["mean_reasoning_steps"]) for w, a in zip(weights, told)) / sum(weights)
+    unit = told[0].get("reasoning_unit", "iterations")
+    p50s = [float(a["latency_ms"]["p50"]) for a in told if isinstance(a.get("latency_ms"), dict)]
+    return [f"{mean:.2f} {unit}", f"{np.mean(p50s):.2f}" if len(p50s) == len(told) else "-"]
 
 
 def t_interval(values: list[float], low: float = 0.0, high: float = 100.0) -> tuple[float, float] | None:
@@ -104,6 +121,9 @@ def parse_row(spec: str) -> tuple[str, list[Run]]:
 def table(rows: list[tuple[str, list[Run]]]) -> str:
     tasks = sorted({t for _, runs in rows for r in runs for t, _ in r.episodes})
     head = ["policy", "episodes", "success (95% Wilson)", "over seeds (95% t)", f"vs {rows[0][0]} (paired 95%)"]
+    reasons = any(r.reasoning for _, runs in rows for r in runs)
+    if reasons:
+        head += ["reasoning / step", "ms / call (p50, in the eval loop)"]
     lines = ["| " + " | ".join(head + tasks) + " |", "|" + " --- |" * (len(head) + len(tasks))]
     for i, (label, runs) in enumerate(rows):
         ok = [v for r in runs for v in r.episodes.values()]
@@ -120,9 +140,10 @@ def table(rows: list[tuple[str, list[Run]]]) -> str:
             else "-"
             for task in tasks
         ]
+        extra = reasoning_cells(runs) if reasons else []
         lines.append(
             f"| {label} | {len(ok)} | {100 * np.mean(ok):.1f} ({lo:.1f}-{hi:.1f}) | {seeds} | {diff} | "
-            + " | ".join(per_task)
+            + " | ".join(extra + per_task)
             + " |"
         )
     return "\n".join(lines)

@@ -5,7 +5,9 @@ Writes into RUN_DIR/plots/:
   env steps, so success and reasoning iterations read as a function of experience);
 - `calibration.png` (when Stage 4 ran): certified risk and mean reasoning iterations against the
   exit threshold tau, from `calibrate/calibration.json`, with the chosen tau marked.
-`--evals LABEL=DIR ...` adds `success.png`: success per task of several `avavla eval` folders.
+`--evals LABEL=DIR ...` adds `success.png`: success per task of several `avavla eval` folders, and
+`frontier.png` where two or more of them report reasoning (AVA-VLA, CoT): overall success (95%
+Wilson bars) against mean reasoning per control step, e.g. one `avavla eval --tau T` per threshold.
 Needs matplotlib (`pip install 'avavla[plot]'`).
 """
 
@@ -19,7 +21,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from avavla.evaluation.schema import task_metrics
+from avavla.evaluation.schema import task_metrics, wilson
 
 # metrics whose panels come first when a stage logs them (the rest follow in log order)
 FIRST = ("charts/success_rate", "charts/mean_reasoning_iterations", "loss", "val/loss", "losses/policy_loss")
@@ -132,6 +134,47 @@ def plot_success(plt, evals: list[tuple[str, dict]], out: Path, name: str = "suc
     return path
 
 
+def plot_frontier(plt, evals: list[tuple[str, dict]], out: Path, name: str = "frontier.png") -> Path | None:
+    """Overall success (95% Wilson) against mean reasoning per control step, one labelled point per
+    evaluation that reports reasoning; None when fewer than two do."""
+    points = []
+    for label, info in evals:
+        ava = info.get("ava") or {}
+        if "mean_reasoning_steps" not in ava:
+            continue
+        ok = [bool(v) for res in task_metrics(info).values() for v in res.get("successes", [])]
+        if not ok:
+            continue
+        lo, hi = wilson(sum(ok), len(ok))
+        rate = 100.0 * sum(ok) / max(len(ok), 1)
+        points.append(
+            (label, float(ava["mean_reasoning_steps"]), rate, lo, hi, ava.get("reasoning_unit", "iterations"))
+        )
+    if len(points) < 2:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 4))
+    points.sort(key=lambda p: p[1])
+    xs, ys = [p[1] for p in points], [p[2] for p in points]
+    ax.errorbar(
+        xs,
+        ys,
+        yerr=[[y - p[3] for y, p in zip(ys, points)], [p[4] - y for y, p in zip(ys, points)]],
+        fmt="o-",
+        capsize=3,
+        color="tab:blue",
+    )
+    for label, x, y, *_ in points:
+        ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    ax.set_xlabel(f"mean reasoning {points[0][5]} per control step")
+    ax.set_ylabel("success (%, 95% Wilson)")
+    ax.set_title("success against reasoning", fontsize=9)
+    fig.tight_layout()
+    path = out / name
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def plot_run(run_dir: str | Path, evals: list[tuple[str, dict]] | None = None) -> list[Path]:
     run_dir = Path(run_dir)
     log = run_dir / "log.jsonl"
@@ -146,6 +189,9 @@ def plot_run(run_dir: str | Path, evals: list[tuple[str, dict]] | None = None) -
         paths.append(plot_calibration(plt, json.loads(calibration.read_text()), out))
     if evals:
         paths.append(plot_success(plt, evals, out))
+        frontier = plot_frontier(plt, evals, out)
+        if frontier:
+            paths.append(frontier)
     return paths
 
 
