@@ -77,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     if argv[0] in ("-V", "--version"):
         print(f"avavla {version()}")
         return 0
+    if "--no-progress" in argv:  # the bars of the libraries a command loads too (transformers reads it at import)
+        os.environ["HF_HUB_DISABLE_PROGRESS_BARS"] = "1"
     for words, module in sorted(COMMANDS.items(), key=lambda kv: -len(kv[0])):
         if tuple(argv[: len(words)]) == words:
             try:
