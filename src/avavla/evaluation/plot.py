@@ -163,8 +163,8 @@ def plot_frontier(plt, evals: list[tuple[str, dict]], out: Path, name: str = "fr
         capsize=3,
         color="tab:blue",
     )
-    for label, x, y, *_ in points:
-        ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    for i, (label, x, y, *_) in enumerate(points):  # neighbours' labels alternate above and below
+        ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, 5 if i % 2 == 0 else -11), fontsize=7)
     ax.set_xlabel(f"mean reasoning {points[0][5]} per control step")
     ax.set_ylabel("success (%, 95% Wilson)")
     ax.set_title("success against reasoning", fontsize=9)
