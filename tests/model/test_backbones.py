@@ -113,5 +113,5 @@ def test_frozen_text_encoder_from_an_installed_package(checkpoints, tmp_path, mo
     assert len(calls) == 1
     loss.backward()
     assert all(p.grad is None for p in text.model.parameters()) and text.proj.weight.grad is not None
-    with pytest.raises(ValueError, match="no installed package 'not_a_package'"):
+    with pytest.raises(ValueError, match=r"no installed package 'not_a_package'.*avavla\[text\]"):
         AVAPolicy(AVAConfig.preset("tiny", text_backbone="hf-text", text_path="package:not_a_package/model"))
