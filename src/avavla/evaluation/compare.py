@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avavla.evaluation.schema import Z95, task_metrics, wilson
+from avavla.evaluation.schema import Z95, reasoning_report, task_metrics, wilson
 
 # two-sided 95% Student t quantiles by degrees of freedom (for intervals over a few seeds)
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
@@ -59,8 +59,7 @@ def load_run(folder: str | Path) -> Run:
         raise ValueError(f"{path}: not an eval_info.json written by `avavla eval` ({exc})") from None
     if not episodes:
         raise ValueError(f"{path}: holds no episodes")
-    ava = info.get("ava") if isinstance(info, dict) else None
-    return Run(path, episodes, ava if isinstance(ava, dict) and "mean_reasoning_steps" in ava else None)
+    return Run(path, episodes, reasoning_report(info))
 
 
 def reasoning_cells(runs: list[Run]) -> list[str]:

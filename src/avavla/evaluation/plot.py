@@ -21,7 +21,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from avavla.evaluation.schema import task_metrics, wilson
+from avavla.evaluation.schema import reasoning_report, success_summary, task_metrics
 
 # metrics whose panels come first when a stage logs them (the rest follow in log order)
 FIRST = ("charts/success_rate", "charts/mean_reasoning_iterations", "loss", "val/loss", "losses/policy_loss")
@@ -137,19 +137,15 @@ def plot_success(plt, evals: list[tuple[str, dict]], out: Path, name: str = "suc
 def plot_frontier(plt, evals: list[tuple[str, dict]], out: Path, name: str = "frontier.png") -> Path | None:
     """Overall success (95% Wilson) against mean reasoning per control step, one labelled point per
     evaluation that reports reasoning; None when fewer than two do."""
-    points = []
+    points, unit = [], "iterations"
     for label, info in evals:
-        ava = info.get("ava") or {}
-        if "mean_reasoning_steps" not in ava:
-            continue
+        ava = reasoning_report(info)
         ok = [bool(v) for res in task_metrics(info).values() for v in res.get("successes", [])]
-        if not ok:
+        if ava is None or not ok:
             continue
-        lo, hi = wilson(sum(ok), len(ok))
-        rate = 100.0 * sum(ok) / max(len(ok), 1)
-        points.append(
-            (label, float(ava["mean_reasoning_steps"]), rate, lo, hi, ava.get("reasoning_unit", "iterations"))
-        )
+        summary = success_summary(ok)
+        points.append((label, float(ava["mean_reasoning_steps"]), summary["pc_success"], *summary["pc_success_ci95"]))
+        unit = ava.get("reasoning_unit", unit)
     if len(points) < 2:
         return None
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -165,7 +161,7 @@ def plot_frontier(plt, evals: list[tuple[str, dict]], out: Path, name: str = "fr
     )
     for i, (label, x, y, *_) in enumerate(points):  # neighbours' labels alternate above and below
         ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, 5 if i % 2 == 0 else -11), fontsize=7)
-    ax.set_xlabel(f"mean reasoning {points[0][5]} per control step")
+    ax.set_xlabel(f"mean reasoning {unit} per control step")
     ax.set_ylabel("success (%, 95% Wilson)")
     ax.set_title("success against reasoning", fontsize=9)
     fig.tight_layout()

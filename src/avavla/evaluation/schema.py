@@ -94,6 +94,13 @@ def summarise(per_task: list[dict]) -> tuple[dict, dict]:
     return per_group, overall
 
 
+def reasoning_report(info: dict) -> dict | None:
+    """The "ava" section of an eval_info.json when its policy reported reasoning (mean_reasoning_steps,
+    reasoning_unit, control_steps, latency_ms, ...); None for BC-only policies and older files."""
+    ava = info.get("ava") if isinstance(info, dict) else None
+    return ava if isinstance(ava, dict) and "mean_reasoning_steps" in ava else None
+
+
 def task_metrics(info: dict) -> dict[str, dict]:
     """{task name: metrics} of an eval_info.json in this schema or the dict form written before it."""
     per_task = info["per_task"]
