@@ -73,6 +73,62 @@ def test_ddp_training_step_identical_across_ranks(tmp_path):
     assert not torch.equal(b0, b1), "ranks must read different shards"
 
 
+def test_ddp_ppo_target_kl_stops_every_rank_at_the_same_minibatch(tmp_path):
+    """Ranks see different rollouts, so their own KL differs; the stop must not (a rank that stops
+    while another steps would hang DDP) and the weights must stay identical."""
+    script = tmp_path / "ppo_worker.py"
+    script.write_text(PPO_WORKER)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29519"]
+    # without the all-reduce of the KL the ranks part ways and DDP hangs: the timeout fails the test
+    res = subprocess.run([*cmd, str(script), str(tmp_path)], capture_output=True, text=True, timeout=180, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    (p0, m0), (p1, m1) = (torch.load(tmp_path / f"ppo{r}.pt") for r in (0, 1))
+    assert m0["charts/update_stopped_early"] == m1["charts/update_stopped_early"] == 1.0
+    assert m0["charts/update_steps"] == m1["charts/update_steps"] >= 1
+    assert all(torch.equal(p0[k], p1[k]) for k in p0), "ranks diverged"
+
+
+PPO_WORKER = """
+import sys
+from pathlib import Path
+import torch, torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+from avavla.config import AVAConfig
+from avavla.policy import AVAPolicy
+from avavla.training.config import PPOConfig
+from avavla.training.ppo import PPOLoss, make_optimizers, ppo_update
+from avavla.training.ppo_rollout import Rollout, sample_step
+from avavla.training.run import frozen, init_distributed
+from avavla.utils.fake import fake_obs
+
+out = Path(sys.argv[1])
+d = init_distributed("cpu")
+torch.manual_seed(0)
+policy = AVAPolicy(AVAConfig.preset("tiny", action_head="gaussian"))
+cfg = PPOConfig(reasoning_steps=2, lr_policy=2e-4, epochs=4, minibatch_size=4, rollout_actions="sample", target_kl=0.02)
+torch.manual_seed(1 + d.rank)  # each rank its own observations and samples
+obs = {k: (torch.as_tensor(v) if k != "task" else v) for k, v in fake_obs(policy.config, 16).items()}
+obs["observation.prev_action"] = torch.zeros(16, policy.config.action_dim)
+E = policy.config.n_action_steps
+policy.eval()
+dec = sample_step(policy, obs, cfg.reasoning_steps, cfg.rollout_actions)
+reward = -(dec.action[:, :E] - 0.5).pow(2).sum((1, 2))
+rollout = Rollout.stack([obs], [dec], [reward], [torch.ones(16, dtype=torch.bool)], [torch.full((16,), E)],
+                        obs["task"], torch.zeros(16), cfg)
+if d.rank == 1:  # rank 1 alone starts above target_kl (k3 of a 0.245 log-ratio: 0.032), the mean of both below
+    rollout.log_prob -= 0.245
+with frozen(policy.model.exit_gate):
+    optimizers, params = make_optimizers(policy, cfg)
+    loss_fn = DDP(PPOLoss(policy, cfg), find_unused_parameters=True)
+    policy.train()
+    metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg)
+torch.save((policy.state_dict(), metrics), out / f"ppo{d.rank}.pt")
+dist.barrier()
+dist.destroy_process_group()
+"""
+
+
 STEP_WORKER = """
 import sys
 from pathlib import Path

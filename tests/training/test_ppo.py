@@ -184,6 +184,34 @@ def test_bc_term_joins_the_loss():
     assert policy.model.action_head.trunk[0].weight.grad is not None
 
 
+def test_target_kl_stops_the_update_before_the_policy_moves_far():
+    def update(target_kl):
+        torch.manual_seed(0)
+        policy = tiny_policy()
+        cfg = PPOConfig(reasoning_steps=2, lr_policy=2e-4, epochs=4, minibatch_size=4, rollout_actions="sample")
+        cfg = dataclasses.replace(cfg, target_kl=target_kl)
+        rollout, _ = bandit_rollout(policy, policy_obs(policy.config, 16), cfg)
+        with frozen(policy.model.exit_gate):
+            optimizers, params = make_optimizers(policy, cfg)
+            loss_fn = PPOLoss(policy, cfg)
+            policy.train()
+            metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg)
+            adv, ret = rollout.advantages(cfg.gamma, cfg.gae_lambda)
+            with torch.no_grad():  # KL of the updated policy to the rollout's on every step
+                kl = loss_fn(rollout.minibatch(torch.arange(16), adv, ret))[1]["approx_kl"]
+        return metrics, float(kl)
+
+    free, free_kl = update(None)
+    assert free["charts/update_steps"] == 4 * 4 and free["charts/update_stopped_early"] == 0.0
+    bounded, bounded_kl = update(0.02)
+    assert bounded["charts/update_stopped_early"] == 1.0
+    assert 1 <= bounded["charts/update_steps"] < 16  # the first minibatch starts at KL 0 and steps
+    # measured: 2 of 16 steps, KL 0.027 against 0.217 after all 16
+    assert bounded_kl < 0.25 * free_kl, (bounded_kl, free_kl)
+    with pytest.raises(ValueError, match="target_kl"):
+        PPOConfig(target_kl=0.0)
+
+
 def test_reasoning_decisions_earn_no_reward_by_default():
     policy = tiny_policy()
     dec = sample_step(policy, policy_obs(policy.config, 3), 2)

@@ -115,6 +115,10 @@ class PPOConfig:
     action_log_std: float | None = None
     minibatch_size: int = 64  # decision sequences (control steps) per minibatch
     epochs: int = 4  # passes over each rollout
+    # a trust region on top of clipping (CleanRL / SB3's target_kl): an update stops at the first minibatch
+    # whose approx KL to the rollout policy (the k3 estimator, averaged over ranks) exceeds it, without
+    # taking that minibatch's step; None runs every epoch
+    target_kl: float | None = None
     grad_clip: float = 1.0  # global grad-norm clip
     value_coef: float = 0.5  # weight of the critic's value loss
     critic_warmup_iterations: int = 2  # first iterations update the critic only (it starts fresh)
@@ -141,6 +145,8 @@ class PPOConfig:
                 f"ppo.action_log_std={self.action_log_std} sets the sigma of sampled actions, but "
                 f"rollout_actions={self.rollout_actions!r} executes the mean; add --set ppo.rollout_actions=sample"
             )
+        if self.target_kl is not None and not self.target_kl > 0:
+            raise ValueError(f"ppo.target_kl={self.target_kl}: expected None or a KL > 0 (CleanRL uses 0.015-0.02)")
         if self.advantage == "grouped" and (self.group_size < 2 or self.n_envs % self.group_size):
             raise ValueError(
                 f"advantage='grouped' needs group_size >= 2 dividing n_envs; got group_size="

@@ -121,6 +121,15 @@ def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
     return float("nan") if var == 0 else float(1 - (returns - values).float().var() / var)
 
 
+def _mean_over_ranks(x: torch.Tensor) -> float:
+    """x's mean over torchrun ranks (x itself on one process): every rank takes the same decision."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        x = x.detach().clone()
+        torch.distributed.all_reduce(x)
+        x /= torch.distributed.get_world_size()
+    return float(x)
+
+
 def ppo_update(
     loss_fn: nn.Module,
     optimizers: dict,
@@ -135,6 +144,7 @@ def ppo_update(
     advantages, returns = rollout.advantages(cfg.gamma, cfg.gae_lambda, cfg.lambda_within_step)  # (T, N, K+1)
     stats = defaultdict(list)
     stepping = {k: v for k, v in optimizers.items() if not critic_only or k == "critic_optimizer"}
+    n_steps, stopped = 0, False
     for _ in range(cfg.epochs):
         usable = rollout.usable_steps()
         for idx in usable[torch.randperm(len(usable))].split(cfg.minibatch_size) if len(usable) else ():
@@ -143,12 +153,28 @@ def ppo_update(
                 next(demos) if demos is not None and not critic_only else None,
                 critic_only,
             )
-            sum(terms.values()).backward()
-            for name, optimizer in stepping.items():
-                mb_stats[name.replace("optimizer", "grad_norm")] = clip_and_step(optimizer, params[name], cfg.grad_clip)
+            sum(terms.values()).backward()  # on every rank before the decision below: DDP syncs in backward
             for k, v in mb_stats.items():
                 stats[k].append(float(v))
+            if (
+                cfg.target_kl is not None
+                and not critic_only
+                and _mean_over_ranks(mb_stats["approx_kl"]) > cfg.target_kl
+            ):
+                stopped = True
+                for optimizer in optimizers.values():
+                    optimizer.zero_grad(set_to_none=True)
+                break
+            for name, optimizer in stepping.items():
+                stats[name.replace("optimizer", "grad_norm")].append(
+                    clip_and_step(optimizer, params[name], cfg.grad_clip)
+                )
+            n_steps += 1
+        if stopped:
+            break
     out = {f"losses/{k}": float(np.mean(v)) for k, v in stats.items()}
+    out["charts/update_steps"] = n_steps  # optimiser steps this update took
+    out["charts/update_stopped_early"] = float(stopped)  # target_kl ended it
     out["losses/explained_variance"] = explained_variance(rollout.values, returns)
     out["charts/trained_steps_fraction"] = len(rollout.usable_steps()) / rollout.n_steps
     return out
