@@ -5,7 +5,7 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from avavla.evaluation.plot import cli_main, curves_title, read_log  # noqa: E402
+from avavla.evaluation.plot import cli_main, curves_title, numeric_series, panels, read_log, rolling_mean  # noqa: E402
 
 
 def write_run(run):
@@ -18,6 +18,8 @@ def write_run(run):
             "charts/env_steps": 1000 * i,
             "charts/success_rate": 0.1 * i,
             "charts/mean_reasoning_iterations": 6.0,
+            "charts/success_rate/reach-v3": 0.25 * i,
+            "charts/success_rate/push-v3": 1.0,
             "done": True,
         }
         for i in (1, 2, 3)
@@ -87,3 +89,15 @@ def test_plot_draws_the_frontier_of_evaluations_that_report_reasoning(tmp_path):
     (tmp_path / "plots" / "frontier.png").unlink()
     assert cli_main([str(tmp_path), "--evals", folders[0], folders[2]]) == 0  # one point: no frontier drawn
     assert not (tmp_path / "plots" / "frontier.png").exists()
+
+
+def test_per_task_success_rates_share_one_panel_as_rolling_means(tmp_path):
+    assert rolling_mean([0.0, 1.0, 0.5, 1.0], 2) == [0.0, 0.5, 0.75, 0.75]
+    write_run(tmp_path)
+    figure = panels(numeric_series(read_log(tmp_path / "log.jsonl")["ppo"], "charts/env_steps"), window=2)
+    titles = [title for title, _ in figure]
+    assert titles[:2] == ["charts/success_rate", "success rate per task (mean of 2 iterations)"]
+    assert not any(t.startswith("charts/success_rate/") for t in titles)
+    per_task = figure[1][1]
+    assert per_task["reach-v3"] == ([1000, 2000, 3000], [0.25, 0.375, 0.625])
+    assert per_task["push-v3"][1] == [1.0, 1.0, 1.0]

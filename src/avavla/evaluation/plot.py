@@ -66,6 +66,27 @@ def numeric_series(rows: list[dict], x_key: str) -> dict[str, tuple[list[float],
     return {k: series[k] for k in order}
 
 
+PER_TASK = "charts/success_rate/"  # Stage 3's rollout success of each task (a few episodes an iteration)
+
+
+def rolling_mean(ys: list[float], window: int) -> list[float]:
+    """The mean of each point and the window - 1 before it (fewer at the start)."""
+    return [sum(ys[max(0, i - window + 1) : i + 1]) / (i + 1 - max(0, i - window + 1)) for i in range(len(ys))]
+
+
+def panels(series: dict, window: int = 5) -> list[tuple[str, dict[str, tuple[list, list]]]]:
+    """(title, {label: (xs, ys)}) per panel: one curve each, except the per-task success rates, which
+    share one panel (rolling means over `window` iterations, after the overall rate's panel)."""
+    per_task = {
+        k[len(PER_TASK) :]: (xs, rolling_mean(ys, window)) for k, (xs, ys) in series.items() if k.startswith(PER_TASK)
+    }
+    out = [(k, {k: v}) for k, v in series.items() if not k.startswith(PER_TASK)]
+    if per_task:
+        at = next((i + 1 for i, (k, _) in enumerate(out) if k == "charts/success_rate"), len(out))
+        out.insert(at, (f"success rate per task (mean of {window} iterations)", per_task))
+    return out
+
+
 def curves_title(stage: str, out: Path) -> str:
     """The figure title, e.g. `ppo (s0-grp)`: the stage and the run folder's name (out is <run>/plots)."""
     return f"{stage} ({out.resolve().parent.name})"
@@ -73,16 +94,19 @@ def curves_title(stage: str, out: Path) -> str:
 
 def plot_curves(plt, stage: str, rows: list[dict], out: Path) -> Path:
     x_key = "charts/env_steps" if any("charts/env_steps" in r for r in rows) else "step"
-    series = numeric_series(rows, x_key)
-    cols = min(4, max(1, len(series)))
-    nrows = max(1, math.ceil(len(series) / cols))
+    figure = panels(numeric_series(rows, x_key))
+    cols = min(4, max(1, len(figure)))
+    nrows = max(1, math.ceil(len(figure) / cols))
     fig, axes = plt.subplots(nrows, cols, figsize=(3.6 * cols, 2.6 * nrows), squeeze=False)
-    for ax, (name, (xs, ys)) in zip(axes.flat, series.items()):
-        ax.plot(xs, ys, marker="." if len(xs) < 50 else None)
+    for ax, (name, curves) in zip(axes.flat, figure):
+        for label, (xs, ys) in curves.items():
+            ax.plot(xs, ys, marker="." if len(xs) < 50 else None, label=label if len(curves) > 1 else None)
+        if len(curves) > 1:
+            ax.legend(fontsize=6)
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("env steps" if x_key != "step" else "step", fontsize=8)
         ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(series) :]:
+    for ax in list(axes.flat)[len(figure) :]:
         ax.axis("off")
     fig.suptitle(curves_title(stage, out))
     fig.tight_layout()
