@@ -326,6 +326,22 @@ def test_rloo_advantages_and_uninformative_groups():
     assert adv[4:].tolist() == [0.0] * 4
 
 
+def test_discounted_group_returns_rank_faster_successes_higher():
+    from avavla.training.ppo_rollout import episode_returns, rloo_advantages
+
+    # 2 episodes, 3 chunks: the first succeeds at its 6th env step (chunks of 4 and 2, then frozen),
+    # the second at its 11th (4 + 4 + 3); a frozen env's chunk executes nothing and earns nothing
+    rewards = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    n_execs = torch.tensor([[4, 4], [2, 4], [0, 3]])
+    assert episode_returns(rewards, n_execs, 1.0).tolist() == [1.0, 1.0]
+    assert episode_returns(rewards, n_execs, 0.9).tolist() == pytest.approx([0.9**5, 0.9**10])
+    assert not rloo_advantages(episode_returns(rewards, n_execs, 1.0), 2)[1].any()  # both succeeded: dropped
+    adv, informative = rloo_advantages(episode_returns(rewards, n_execs, 0.9), 2)
+    assert informative.all() and adv[0] > 0 > adv[1]
+    with pytest.raises(ValueError, match="group_gamma"):
+        PPOConfig(group_gamma=0.0)
+
+
 @pytest.mark.sim
 def test_grouped_rollouts_share_a_seed_and_train_on_informative_episodes(tmp_path):
     from avavla.training.ppo_rollout import EnvRunner

@@ -126,6 +126,10 @@ class PPOConfig:
     # others' in its group; groups that all succeed or all fail carry no signal and are dropped
     advantage: str = "gae"  # "gae": the critic's GAE; "grouped": critic-free RLOO over groups of episodes
     group_size: int = 4  # "grouped": whole episodes per group, one task and seed
+    # "grouped": the discount per env step of the episode returns a group compares. 1: success or not, so a
+    # group that all succeeds is dropped; < 1: a success after L steps scores group_gamma^(L-1), so faster
+    # successes beat slower ones and such groups train too
+    group_gamma: float = 1.0
     lambda_within_step: float = 1.0  # GAE lambda between reasoning iterations of one control step
     bootstrap_truncated: bool = True  # an episode cut by max_episode_steps bootstraps from V(last frame)
     shaped_reward: bool = False  # add the simulator's shaped reward (scaled) to the success reward
@@ -145,6 +149,8 @@ class PPOConfig:
                 f"ppo.action_log_std={self.action_log_std} sets the sigma of sampled actions, but "
                 f"rollout_actions={self.rollout_actions!r} executes the mean; add --set ppo.rollout_actions=sample"
             )
+        if not 0 < self.group_gamma <= 1:
+            raise ValueError(f"ppo.group_gamma={self.group_gamma}: expected a discount in (0, 1]")
         if self.target_kl is not None and not self.target_kl > 0:
             raise ValueError(f"ppo.target_kl={self.target_kl}: expected None or a KL > 0 (CleanRL uses 0.015-0.02)")
         if self.advantage == "grouped" and (self.group_size < 2 or self.n_envs % self.group_size):

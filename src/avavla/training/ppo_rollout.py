@@ -263,6 +263,15 @@ def env_configs(
     ]
 
 
+def episode_returns(rewards: torch.Tensor, n_execs: torch.Tensor, gamma: float) -> np.ndarray:
+    """(T, N) rewards of each control step and the env steps it executed -> (N,) returns discounted by
+    gamma per env step: a chunk's reward counts at its last executed step (where a success ends the
+    episode), so an episode that succeeds at its L-th step returns gamma^(L-1) * success_reward."""
+    elapsed = n_execs.double().cumsum(0)  # env steps done by the end of each chunk
+    discount = gamma ** (elapsed - 1).clamp(min=0)
+    return (rewards.double() * discount).sum(0).numpy()
+
+
 def rloo_advantages(returns: np.ndarray, group_size: int) -> tuple[np.ndarray, np.ndarray]:
     """(N,) episode returns in consecutive groups -> (advantage, informative) per episode:
     R_i minus the mean of the other episodes of its group (RLOO, Kool et al. 2019); a group whose
@@ -415,7 +424,7 @@ class EnvRunner:
             if not live.any():
                 break
         self.prev_action.zero_(), self.prev_latent.zero_()
-        returns = torch.stack(rewards).sum(0).numpy()  # (N,) task return of each episode
+        returns = episode_returns(torch.stack(rewards), torch.stack(n_execs), cfg.group_gamma)  # (N,)
         adv, informative = rloo_advantages(returns, self.G)
         valid = torch.stack(alive).float() * torch.from_numpy(informative).float()  # (T, N)
         rollout = Rollout.stack(obs, decisions, rewards, dones, n_execs, self.tasks, torch.zeros(self.N), cfg)
