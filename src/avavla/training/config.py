@@ -115,9 +115,9 @@ class PPOConfig:
     action_log_std: float | None = None
     minibatch_size: int = 64  # decision sequences (control steps) per minibatch
     epochs: int = 4  # passes over each rollout
-    # a trust region on top of clipping (CleanRL / SB3's target_kl): an update stops at the first minibatch
-    # whose approx KL to the rollout policy (the k3 estimator, averaged over ranks) exceeds it, without
-    # taking that minibatch's step; None runs every epoch
+    # a trust region on top of clipping (like SB3's target_kl, without its factor 1.5): an update stops at the
+    # first minibatch whose approx KL to the rollout policy (the k3 estimator, averaged over ranks) exceeds
+    # it, without taking that minibatch's step; None runs every epoch
     target_kl: float | None = None
     grad_clip: float = 1.0  # global grad-norm clip
     value_coef: float = 0.5  # weight of the critic's value loss
@@ -152,7 +152,7 @@ class PPOConfig:
         if not 0 < self.group_gamma <= 1:
             raise ValueError(f"ppo.group_gamma={self.group_gamma}: expected a discount in (0, 1]")
         if self.target_kl is not None and not self.target_kl > 0:
-            raise ValueError(f"ppo.target_kl={self.target_kl}: expected None or a KL > 0 (CleanRL uses 0.015-0.02)")
+            raise ValueError(f"ppo.target_kl={self.target_kl}: expected None or a KL > 0")
         if self.advantage == "grouped" and (self.group_size < 2 or self.n_envs % self.group_size):
             raise ValueError(
                 f"advantage='grouped' needs group_size >= 2 dividing n_envs; got group_size="
