@@ -71,7 +71,8 @@ PER_TASK = "charts/success_rate/"  # Stage 3's rollout success of each task (a f
 
 def rolling_mean(ys: list[float], window: int) -> list[float]:
     """The mean of each point and the window - 1 before it (fewer at the start)."""
-    return [sum(ys[max(0, i - window + 1) : i + 1]) / (i + 1 - max(0, i - window + 1)) for i in range(len(ys))]
+    windows = (ys[max(0, i - window + 1) : i + 1] for i in range(len(ys)))
+    return [sum(w) / len(w) for w in windows]
 
 
 def panels(series: dict, window: int = 5) -> list[tuple[str, dict[str, tuple[list, list]]]]:

@@ -145,8 +145,8 @@ def ppo_update(
     stats = defaultdict(list)
     stepping = {k: v for k, v in optimizers.items() if not critic_only or k == "critic_optimizer"}
     n_steps, stopped = 0, False
+    usable = rollout.usable_steps()
     for _ in range(cfg.epochs):
-        usable = rollout.usable_steps()
         for idx in usable[torch.randperm(len(usable))].split(cfg.minibatch_size) if len(usable) else ():
             terms, mb_stats = loss_fn(
                 rollout.minibatch(idx, advantages, returns),
@@ -176,7 +176,7 @@ def ppo_update(
     out["charts/update_steps"] = n_steps  # optimiser steps this update took
     out["charts/update_stopped_early"] = float(stopped)  # target_kl ended it
     out["losses/explained_variance"] = explained_variance(rollout.values, returns)
-    out["charts/trained_steps_fraction"] = len(rollout.usable_steps()) / rollout.n_steps
+    out["charts/trained_steps_fraction"] = len(usable) / rollout.n_steps
     return out
 
 
