@@ -360,6 +360,7 @@ def test_grouped_rollouts_share_a_seed_and_train_on_informative_episodes(tmp_pat
     assert len(episodes) == 4 and env_steps == sum(e["length"] for e in episodes)
     assert sorted(e["task"] for e in episodes) == ["push-v3", "push-v3", "reach-v3", "reach-v3"]
     assert rollout.valid.shape == rollout.dones.shape and rollout.dones.sum() == 4  # each episode ends once
+    assert rollout.success.shape == (4,) and sorted(rollout.success.tolist()) == sorted(e["success"] for e in episodes)
     adv, ret = rollout.advantages(cfg.gamma, cfg.gae_lambda)
     assert torch.equal(adv[..., 0], rollout.fixed_advantages)
     loss_fn, (optimizers, params) = PPOLoss(policy, cfg), make_optimizers(policy, cfg)

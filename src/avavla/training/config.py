@@ -136,6 +136,11 @@ class PPOConfig:
     shaped_scale: float = 0.01  # scale of the shaped reward when shaped_reward is on
     success_reward: float = 1.0  # reward of the step that reaches success
     bc_coef: float = 0.0  # optional BC term on demonstrations against collapse
+    # self-imitation (training/self_imitation.py, "grouped" only): after each PPO update, this many policy
+    # optimiser steps of the BC loss on decisions of successful rollout episodes, labelled with the actions
+    # the env executed (with the demonstrations' BC term beside it when bc_coef > 0); 0: off
+    self_imitation_steps: int = 0
+    self_imitation_capacity: int = 10_000  # decisions the success replay keeps (FIFO; ~25 kB each at 2 x 64 px)
     max_episode_steps: int = 500  # env step limit during rollouts (the evaluation protocol's horizon)
     log_every: int = 1  # iterations between log.jsonl lines
     ckpt_every: int = 5  # iterations between resumable checkpoints
@@ -151,6 +156,16 @@ class PPOConfig:
             )
         if not 0 < self.group_gamma <= 1:
             raise ValueError(f"ppo.group_gamma={self.group_gamma}: expected a discount in (0, 1]")
+        if self.self_imitation_steps < 0 or self.self_imitation_capacity < 1:
+            raise ValueError(
+                f"ppo.self_imitation_steps={self.self_imitation_steps}, ppo.self_imitation_capacity="
+                f"{self.self_imitation_capacity}: expected steps >= 0 and capacity >= 1"
+            )
+        if self.self_imitation_steps and self.advantage != "grouped":
+            raise ValueError(
+                f"ppo.self_imitation_steps={self.self_imitation_steps} replays whole successful episodes, which "
+                f"only grouped rollouts collect; add --set ppo.advantage=grouped or set it to 0"
+            )
         if self.target_kl is not None and not self.target_kl > 0:
             raise ValueError(f"ppo.target_kl={self.target_kl}: expected None or a KL > 0")
         if self.advantage == "grouped" and (self.group_size < 2 or self.n_envs % self.group_size):

@@ -7,6 +7,8 @@ with the clipped objective on both decision types and a value loss on every late
 Everything of the policy trains (encoder, latent init, pi_phi, f_theta, action head) at
 lr_policy, the critic at lr_critic with its own optimiser; the exit gate does not (Stage 4
 calibrates it). Under torchrun each rank runs its own envs and DDP averages the gradients.
+With ppo.self_imitation_steps, supervised steps on the policy's own successful episodes follow
+each update (training/self_imitation.py).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from avavla.policy.inputs import check_observation
 from avavla.training.config import PPOConfig
 from avavla.training.ppo_rollout import Decisions, EnvRunner, Rollout, unroll_decisions
 from avavla.training.run import StageRun, clip_and_step, frozen
+from avavla.training.self_imitation import SuccessReplay
 from avavla.utils.threads import torch_threads
 
 
@@ -81,7 +84,27 @@ class PPOLoss(nn.Module):
         super().__init__()
         self.policy, self.cfg = policy, cfg
 
-    def forward(self, mb: dict, bc_batch: dict | None = None, critic_only: bool = False) -> tuple[dict, dict]:
+    def forward(
+        self,
+        mb: dict | None,
+        bc_batch: dict | None = None,
+        critic_only: bool = False,
+        replay_batch: dict | None = None,
+    ) -> tuple[dict, dict]:
+        """mb None: the supervised terms alone (the self-imitation steps)."""
+        policy, cfg = self.policy, self.cfg
+        terms, stats = {}, {}
+        if mb is not None:
+            terms, stats = self._ppo_terms(mb, critic_only)
+        if bc_batch is not None and not critic_only:  # against collapse: the action loss on demonstrations
+            bc_loss = policy(bc_batch, u_mode="mean")[0]
+            terms["bc"], stats["bc_loss"] = cfg.bc_coef * bc_loss, bc_loss.detach()
+        if replay_batch is not None and not critic_only:  # the same loss on the policy's own successes
+            sil_loss = policy(replay_batch, u_mode="mean")[0]
+            terms["self_imitation"], stats["self_imitation_loss"] = sil_loss, sil_loss.detach()
+        return terms, stats
+
+    def _ppo_terms(self, mb: dict, critic_only: bool) -> tuple[dict, dict]:
         policy, cfg = self.policy, self.cfg
         with policy._autocast():
             ctx = policy.encode(check_observation(mb["obs"], policy.config, batched=True), carried=False)
@@ -94,11 +117,7 @@ class PPOLoss(nn.Module):
                 action=mb["action"],
                 action_mode=cfg.rollout_actions,
             )
-        terms, stats = ppo_terms(new, mb, cfg, critic_only)
-        if bc_batch is not None and not critic_only:  # against collapse: the action loss on demonstrations
-            bc_loss = policy(bc_batch, u_mode="mean")[0]
-            terms["bc"], stats["bc_loss"] = cfg.bc_coef * bc_loss, bc_loss.detach()
-        return terms, stats
+        return ppo_terms(new, mb, cfg, critic_only)
 
 
 # ---------------------------------------------------------------------------- the update
@@ -180,6 +199,30 @@ def ppo_update(
     return out
 
 
+def self_imitation_update(
+    loss_fn: nn.Module,
+    optimizers: dict,
+    params: dict,
+    replay: SuccessReplay,
+    cfg: PPOConfig,
+    demos: Iterator[dict] | None = None,
+) -> dict:
+    """cfg.self_imitation_steps policy-optimiser steps on replay batches of cfg.minibatch_size (and a demo
+    batch each when demos are given); every rank steps alike, or none does while any rank's replay is empty."""
+    out = {"charts/replay_decisions": len(replay), "charts/replay_episodes": replay.episodes}
+    if not cfg.self_imitation_steps or _mean_over_ranks(torch.tensor(float(len(replay) > 0))) < 1:
+        return out
+    losses = []
+    for _ in range(cfg.self_imitation_steps):
+        demo = next(demos) if demos is not None else None
+        terms, stats = loss_fn(None, demo, False, replay.sample(cfg.minibatch_size))
+        sum(terms.values()).backward()
+        clip_and_step(optimizers["policy_optimizer"], params["policy_optimizer"], cfg.grad_clip)
+        losses.append(float(stats["self_imitation_loss"]))
+    out["losses/self_imitation_loss"] = float(np.mean(losses))
+    return out
+
+
 # ---------------------------------------------------------------------------- the stage
 def episode_metrics(episodes: list[dict]) -> dict:
     """Over the episodes that finished this iteration (none: no keys, rather than a NaN), and the
@@ -207,14 +250,19 @@ def train_iteration(
     demos: Iterator[dict] | None,
     world_size: int = 1,
     critic_only: bool = False,
+    replay: SuccessReplay | None = None,
 ) -> tuple[dict, int]:
-    """One rollout (eval mode, no grad) and one update (train mode): (metrics, env steps on this rank)."""
+    """One rollout (eval mode, no grad) and one update (train mode): (metrics, env steps on this rank);
+    with a replay, its successful episodes join it and the self-imitation steps follow the update."""
     t0 = time.perf_counter()
     policy.eval()
     rollout, episodes, env_steps = envs.collect_groups(policy) if cfg.advantage == "grouped" else envs.collect(policy)
     t1 = time.perf_counter()
     policy.train()
     metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg, demos, critic_only)
+    if replay is not None and rollout.success is not None:
+        replay.add(rollout, rollout.success, policy.normalizer.unaction)
+        metrics.update(self_imitation_update(loss_fn, optimizers, params, replay, cfg, demos))
     for optimizer in optimizers.values():
         optimizer.zero_grad(set_to_none=True)  # a critic-only update leaves the policy's gradients behind
     t2 = time.perf_counter()
@@ -241,8 +289,11 @@ def check_ppo(policy: AVAPolicy, cfg: PPOConfig, tasks: list[str], demos) -> Non
             "(`--set model.action_head=gaussian`)"
         )
     for name in ("iterations", "n_envs", "rollout_steps", "reasoning_steps", "minibatch_size", "epochs"):
+        if name == "epochs" and cfg.epochs == 0 and cfg.self_imitation_steps:
+            continue  # no policy-gradient step: the self-imitation ablation
         if getattr(cfg, name) < 1:
-            raise ValueError(f"ppo.{name}={getattr(cfg, name)} must be >= 1")
+            hint = " (or 0 with ppo.self_imitation_steps > 0: self-imitation alone)" if name == "epochs" else ""
+            raise ValueError(f"ppo.{name}={getattr(cfg, name)} must be >= 1{hint}")
     if not tasks:
         raise ValueError("tasks is empty; give at least one Meta-World task for the rollouts")
     if cfg.bc_coef > 0 and demos is None:
@@ -301,6 +352,9 @@ def run_ppo(
         env_steps = int((status or {}).get("metrics", {}).get("charts/env_steps", 0))
         loss_fn = run.wrap(PPOLoss(policy, cfg))
         bc = _cycle(demos) if cfg.bc_coef > 0 else None
+        replay = None
+        if cfg.self_imitation_steps:
+            replay = SuccessReplay(cfg.self_imitation_capacity, policy.config.chunk_size)
         envs = EnvRunner(
             policy,
             tasks,
@@ -325,6 +379,7 @@ def run_ppo(
                         bc,
                         run.dist.world_size,
                         critic_only=cfg.advantage == "gae" and it < cfg.critic_warmup_iterations,
+                        replay=replay,
                     )
                     env_steps += steps * run.dist.world_size
                     metrics["charts/env_steps"] = env_steps

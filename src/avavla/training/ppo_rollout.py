@@ -148,6 +148,7 @@ class Rollout:
     reasoning_entropy: torch.Tensor  # (T, N, K)
     valid: torch.Tensor | None = None  # (T, N) steps the update uses (grouped: live, informative episodes)
     fixed_advantages: torch.Tensor | None = None  # (T, N) grouped mode: one advantage per episode
+    success: torch.Tensor | None = None  # (N,) grouped mode: the env's one episode succeeded
 
     @classmethod
     def stack(
@@ -408,7 +409,7 @@ class EnvRunner:
         self.prev_action.zero_(), self.prev_latent.zero_()
         self.ep_return[:], self.ep_length[:] = 0.0, 0
         obs, decisions, rewards, dones, n_execs, alive, episodes = [], [], [], [], [], [], []
-        live = np.ones(self.N, bool)
+        live, success = np.ones(self.N, bool), np.zeros(self.N, bool)
         for _ in range(-(-cfg.max_episode_steps // E)):
             obs.append(self.policy_obs())
             dec = sample_step(policy, obs[-1], cfg.reasoning_steps, cfg.rollout_actions)
@@ -419,7 +420,10 @@ class EnvRunner:
             rewards.append(torch.from_numpy(np.where(live, reward, 0.0).astype(np.float32)))  # a frozen env
             dones.append(torch.from_numpy(ended & live))  # replays its last (successful) step: no reward again
             n_execs.append(torch.from_numpy(np.where(live, n_exec, 0)))
-            episodes += [e for e, i in zip(finished, np.flatnonzero(ended)) if live[i]]
+            for e, i in zip(finished, np.flatnonzero(ended)):
+                if live[i]:
+                    episodes.append(e)
+                    success[i] = e["success"]
             live &= ~ended
             if not live.any():
                 break
@@ -430,6 +434,7 @@ class EnvRunner:
         rollout = Rollout.stack(obs, decisions, rewards, dones, n_execs, self.tasks, torch.zeros(self.N), cfg)
         rollout.valid = valid.to(rollout.values.device)
         rollout.fixed_advantages = torch.from_numpy(adv).float()[None].expand_as(valid).to(rollout.values.device)
+        rollout.success = torch.from_numpy(success)
         return rollout, episodes, int(sum(int(n.sum()) for n in n_execs))
 
     def close(self) -> None:
