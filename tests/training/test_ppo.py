@@ -103,7 +103,7 @@ def bandit_rollout(policy: AVAPolicy, obs: dict, cfg: PPOConfig) -> tuple[Rollou
     """One control step per episode (N = batch, T = 1); task reward -(a - a*)^2 summed over the executed part."""
     B, E = len(obs["task"]), policy.config.n_action_steps
     policy.eval()
-    dec = sample_step(policy, obs, cfg.reasoning_steps, cfg.rollout_actions)
+    dec = sample_step(policy, obs, cfg.reasoning_steps, cfg.rollout_actions, cfg.rollout_reasoning)
     reward = -(dec.action[:, :E] - A_STAR).pow(2).sum((1, 2))  # (B,)
     rollout = Rollout.stack(
         [obs],
@@ -123,7 +123,7 @@ def bandit_rollout(policy: AVAPolicy, obs: dict, cfg: PPOConfig) -> tuple[Rollou
     return rollout, stats
 
 
-def train_bandit(entropy_coef: float, rounds: int = 6) -> tuple[dict, dict]:
+def train_bandit(entropy_coef: float, rounds: int = 6, rollout_reasoning: str = "sample") -> tuple[dict, dict]:
     policy = tiny_policy()
     obs = policy_obs(policy.config, 16)
     cfg = PPOConfig(
@@ -135,6 +135,7 @@ def train_bandit(entropy_coef: float, rounds: int = 6) -> tuple[dict, dict]:
         entropy_coef=entropy_coef,
         smoothness_coef=0.0,
         rollout_actions="sample",
+        rollout_reasoning=rollout_reasoning,
     )
     with frozen(policy.model.exit_gate):
         optimizers, params = make_optimizers(policy, cfg)
@@ -159,6 +160,32 @@ def test_update_moves_the_action_mean_to_the_optimum(bandit):
     before, after = bandit[0.0]
     assert after["distance"] < 0.5 * before["distance"]
     assert after["reward"] > before["reward"] + 1.0
+
+
+def test_mean_reasoning_trains_through_the_action_decision_alone():
+    before, after = train_bandit(0.0, rollout_reasoning="mean")
+    # measured: distance 0.44 -> 0.12 after 6 rounds (sampled reasoning: 0.42 -> 0.08), u never sampled
+    assert after["distance"] < 0.5 * before["distance"]
+    assert before["reasoning_entropy"] == after["reasoning_entropy"] == 0.0
+    policy = tiny_policy()
+    obs = policy_obs(policy.config, 3)
+    policy.eval().set_exit(tau=2.0, min_steps=2, max_steps=2)
+    with torch.no_grad():
+        policy.model.action_head.log_std.fill_(-12.0)  # a noiseless chunk is the evaluated one
+    dec = sample_step(policy, obs, 2, "sample", "mean")
+    torch.testing.assert_close(
+        policy.normalizer.unaction(dec.action), policy.predict_action_chunk(obs), atol=1e-4, rtol=0
+    )
+    assert torch.equal(dec.u_log_prob, torch.zeros_like(dec.u_log_prob))
+    cfg = PPOConfig(reasoning_steps=2, rollout_actions="sample", rollout_reasoning="mean")
+    rollout, _ = bandit_rollout(policy, policy_obs(policy.config, 4), cfg)
+    adv, ret = rollout.advantages(cfg.gamma, cfg.gae_lambda)
+    with torch.no_grad():
+        policy.model.reasoning_policy.mean.weight.add_(0.05)  # pi_phi's means move: the stored u are not replayed
+        stats = PPOLoss(policy, cfg)(rollout.minibatch(torch.arange(4), adv, ret))[1]
+    assert stats["approx_kl"] > 0
+    with pytest.raises(ValueError, match="no stochastic decision"):
+        PPOConfig(rollout_reasoning="mean")
 
 
 def test_entropy_penalty_shrinks_the_reasoning_policy(bandit):

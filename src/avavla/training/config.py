@@ -113,6 +113,10 @@ class PPOConfig:
     # fits it, and its initial -1, sigma 0.37 in normalised units, halves BC's success). With "mean" the
     # rollouts of one seed barely differ (u moves the action little), so grouped advantages see no contrast
     action_log_std: float | None = None
+    # "sample": every u_k ~ pi_phi is a decision of its own (the paper's POMDP); "mean": u_k at pi_phi's mean, as
+    # evaluation runs, so the sampled action chunk is the only decision and the reasoning trains through its
+    # log-probability (u barely moves the action, issue 9, so sampled u adds K noisy decisions and little contrast)
+    rollout_reasoning: str = "sample"
     minibatch_size: int = 64  # decision sequences (control steps) per minibatch
     epochs: int = 4  # passes over each rollout
     # a trust region on top of clipping (like SB3's target_kl, without its factor 1.5): an update stops at the
@@ -149,6 +153,11 @@ class PPOConfig:
     def __post_init__(self):
         if self.action_log_std is not None and not -7.0 <= self.action_log_std <= 1.0:
             raise ValueError(f"ppo.action_log_std={self.action_log_std}: expected None or a log sigma in [-7, 1]")
+        if self.rollout_reasoning == "mean" and self.rollout_actions != "sample":
+            raise ValueError(
+                "ppo.rollout_reasoning=mean with rollout_actions=mean leaves no stochastic decision to train; "
+                "add --set ppo.rollout_actions=sample"
+            )
         if self.action_log_std is not None and self.rollout_actions != "sample":
             raise ValueError(
                 f"ppo.action_log_std={self.action_log_std} sets the sigma of sampled actions, but "
@@ -176,6 +185,7 @@ class PPOConfig:
         for name, options in (
             ("reasoning_reward", ("none", "paper")),
             ("rollout_actions", ("mean", "sample")),
+            ("rollout_reasoning", ("mean", "sample")),
             ("advantage", ("gae", "grouped")),
         ):
             if getattr(self, name) not in options:

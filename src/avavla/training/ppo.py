@@ -47,7 +47,10 @@ def ppo_terms(new: Decisions, mb: dict, cfg: PPOConfig, critic_only: bool = Fals
     value_loss = 0.5 * (new.values.float() - mb["returns"]).pow(2).mean()
     if critic_only:
         return {"value": cfg.value_coef * value_loss}, {"value_loss": value_loss.detach()}
-    decisions = slice(None, -1) if cfg.rollout_actions == "mean" else slice(None)
+    if cfg.rollout_reasoning == "mean":  # the action chunk is the only stochastic decision
+        decisions = slice(-1, None)
+    else:  # mean actions: the reasoning updates alone
+        decisions = slice(None, -1) if cfg.rollout_actions == "mean" else slice(None)
     logratio = (new.log_prob(mb["n_exec"]).float() - mb["log_prob"])[:, decisions]  # (M, K+1) or (M, K)
     ratio = logratio.exp()
     adv = mb["advantages"][:, decisions]
@@ -116,6 +119,7 @@ class PPOLoss(nn.Module):
                 u=mb["u"],
                 action=mb["action"],
                 action_mode=cfg.rollout_actions,
+                reasoning_mode=cfg.rollout_reasoning,
             )
         return ppo_terms(new, mb, cfg, critic_only)
 

@@ -61,15 +61,24 @@ def unroll_decisions(
     u: torch.Tensor | None = None,
     action: torch.Tensor | None = None,
     action_mode: str = "sample",
+    reasoning_mode: str = "sample",
 ) -> Decisions:
     """Sample a control step's decisions (u, action None) or re-evaluate stored ones under new weights.
 
     action_mode "mean" takes the head's mean chunk, the action evaluation executes: exploration
-    is then in u alone, and the action decision is deterministic (log-probability 0)."""
+    is then in u alone, and the action decision is deterministic (log-probability 0).
+    reasoning_mode "mean" runs every u_k at pi_phi's mean, as evaluation does (u is ignored: the
+    means are recomputed under the current weights): the reasoning is then a deterministic part
+    of the action policy, trained through the action's log-probability, and its decisions have
+    log-probability, entropy and log sigma 0."""
     z = model.init_latent(ctx)
     latents, steps = [z], []
     for k in range(n_steps):
-        steps.append(model.step(z, ctx, u_mode="sample", u=None if u is None else u[:, k]))
+        if reasoning_mode == "mean":
+            out = model.step(z, ctx, u_mode="mean")
+            steps.append(dataclasses.replace(out, u_log_std=torch.zeros_like(out.u_mean)))
+        else:
+            steps.append(model.step(z, ctx, u_mode="sample", u=None if u is None else u[:, k]))
         z = steps[-1].z
         latents.append(z)
     head = model.action_head
@@ -86,14 +95,19 @@ def unroll_decisions(
         action_lp = torch.zeros(action.shape[0], n_exec, device=action.device)
     else:
         action_lp = head.step_log_prob(out.float(), action[:, :n_exec].float())  # (B, E), float32 as for u
+    if reasoning_mode == "mean":
+        u_lp = entropy = torch.zeros(action.shape[0], n_steps, device=action.device)
+    else:
+        u_lp = torch.stack([gaussian_log_prob(*g) for g in gauss], 1)
+        entropy = torch.stack([gaussian_entropy(g[2]) for g in gauss], 1)
     return Decisions(
         u=torch.stack([s.u for s in steps], 1),
         action=action,
-        u_log_prob=torch.stack([gaussian_log_prob(*g) for g in gauss], 1),  # (B, K)
+        u_log_prob=u_lp,  # (B, K)
         action_log_prob=action_lp,  # (B, E)
         u_log_std=torch.stack([g[2] for g in gauss], 1),  # (B, K, U)
         values=values,
-        reasoning_entropy=torch.stack([gaussian_entropy(g[2]) for g in gauss], 1),  # (B, K)
+        reasoning_entropy=entropy,  # (B, K)
         smoothness=torch.stack([s.dz.float().pow(2).mean(-1) for s in steps], 1),  # (B, K)
         z_final=z,
     )
@@ -114,11 +128,20 @@ def reasoning_rewards(dec: Decisions, cfg: PPOConfig) -> torch.Tensor:
 
 
 @torch.no_grad()
-def sample_step(policy: AVAPolicy, obs: dict, n_steps: int, action_mode: str = "sample") -> Decisions:
+def sample_step(
+    policy: AVAPolicy, obs: dict, n_steps: int, action_mode: str = "sample", reasoning_mode: str = "sample"
+) -> Decisions:
     """Encode once (the model's context caches keys/values for all K iterations), then sample."""
     with policy._autocast():
         ctx = policy.encode(check_observation(obs, policy.config, batched=True), carried=False)
-        dec = unroll_decisions(policy.model, ctx, n_steps, policy.config.n_action_steps, action_mode=action_mode)
+        dec = unroll_decisions(
+            policy.model,
+            ctx,
+            n_steps,
+            policy.config.n_action_steps,
+            action_mode=action_mode,
+            reasoning_mode=reasoning_mode,
+        )
     return Decisions(**{f.name: getattr(dec, f.name).float() for f in dataclasses.fields(dec)})
 
 
@@ -386,7 +409,7 @@ class EnvRunner:
         obs, decisions, rewards, dones, n_execs, episodes = [], [], [], [], [], []
         for _ in range(cfg.rollout_steps):
             obs.append(self.policy_obs())
-            dec = sample_step(policy, obs[-1], cfg.reasoning_steps, cfg.rollout_actions)
+            dec = sample_step(policy, obs[-1], cfg.reasoning_steps, cfg.rollout_actions, cfg.rollout_reasoning)
             chunk = policy.normalizer.unaction(dec.action[:, :E]).cpu().numpy()  # (N, E, A) env units
             reward, ended, n_exec, finished = self.execute(chunk)
             if cfg.bootstrap_truncated and self.truncated.any():  # a time limit is not a failure state:
@@ -412,7 +435,7 @@ class EnvRunner:
         live, success = np.ones(self.N, bool), np.zeros(self.N, bool)
         for _ in range(-(-cfg.max_episode_steps // E)):
             obs.append(self.policy_obs())
-            dec = sample_step(policy, obs[-1], cfg.reasoning_steps, cfg.rollout_actions)
+            dec = sample_step(policy, obs[-1], cfg.reasoning_steps, cfg.rollout_actions, cfg.rollout_reasoning)
             chunk = policy.normalizer.unaction(dec.action[:, :E]).cpu().numpy()  # (N, E, A)
             reward, ended, n_exec, finished = self.execute(chunk)
             alive.append(torch.from_numpy(live.copy()))
