@@ -188,6 +188,17 @@ def test_mean_reasoning_trains_through_the_action_decision_alone():
         PPOConfig(rollout_reasoning="mean")
 
 
+def test_a_minibatch_of_one_control_step_has_a_finite_loss():
+    # with the chunk the only decision, one control step is one advantage, whose unbiased std is NaN: a real
+    # run's weights all went NaN at iteration 17 when its informative steps left a minibatch of one
+    policy = tiny_policy()
+    cfg = PPOConfig(reasoning_steps=2, rollout_actions="sample", rollout_reasoning="mean")
+    rollout, _ = bandit_rollout(policy, policy_obs(policy.config, 4), cfg)
+    adv, ret = rollout.advantages(cfg.gamma, cfg.gae_lambda)
+    terms, _ = PPOLoss(policy, cfg)(rollout.minibatch(torch.arange(1), adv, ret))
+    assert torch.isfinite(sum(terms.values()))
+
+
 def test_entropy_penalty_shrinks_the_reasoning_policy(bandit):
     # the paper penalises H(pi_phi) (denoising): measured 3.35 -> 0.5 nats with lambda1 = 0.05, ~3.6 without
     (before, penalised), (_, free) = bandit[0.05], bandit[0.0]

@@ -2,6 +2,7 @@
 pickle is refused without running its code (issue 10)."""
 
 import json
+import math
 import os
 import pathlib
 import pickle
@@ -165,3 +166,16 @@ def test_an_exploding_loss_warns_in_the_log_and_the_progress_bar(tmp_path):
         assert "loss=0.1 WARNING smoothness=4e+06" in bar.postfix
     rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     assert [r.get("warning") for r in rows] == [None] * 4 + ["smoothness=4e+06 is 2000000x its running median 2"]
+
+
+def test_a_non_finite_gradient_skips_the_step():
+    from avavla.training.run import clip_and_step
+
+    w = torch.nn.Parameter(torch.ones(3))
+    optimizer = torch.optim.Adam([w], lr=0.1)
+    (w * torch.tensor([1.0, float("nan"), 1.0])).sum().backward()
+    assert math.isnan(clip_and_step(optimizer, [w], 1.0))
+    assert torch.equal(w.detach(), torch.ones(3)) and w.grad is None  # no NaN written, the gradient dropped
+    w.sum().backward()
+    clip_and_step(optimizer, [w], 1.0)
+    assert (w.detach() < 1).all()  # the next finite step trains as usual

@@ -54,7 +54,9 @@ def ppo_terms(new: Decisions, mb: dict, cfg: PPOConfig, critic_only: bool = Fals
     logratio = (new.log_prob(mb["n_exec"]).float() - mb["log_prob"])[:, decisions]  # (M, K+1) or (M, K)
     ratio = logratio.exp()
     adv = mb["advantages"][:, decisions]
-    adv = (adv - adv.mean()) / (adv.std() + 1e-8)  # normalised per minibatch, as in CleanRL
+    # normalised per minibatch, as in CleanRL; one decision alone (a minibatch of one control step when the
+    # chunk is the only decision) has no std: its centred advantage is 0 either way, never NaN
+    adv = (adv - adv.mean()) / ((adv.std() if adv.numel() > 1 else 0.0) + 1e-8)
     policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
     entropy = new.reasoning_entropy.float().mean()
     smoothness = new.smoothness.float().mean()

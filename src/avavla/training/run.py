@@ -312,9 +312,13 @@ def clip_and_step(
     max_norm: float,
     scheduler: torch.optim.lr_scheduler.LRScheduler | None = None,
 ) -> float:
-    """One optimiser step after backward: global grad-norm clip, step, schedule, zero. Returns the norm."""
+    """One optimiser step after backward: global grad-norm clip, step, schedule, zero. Returns the norm.
+
+    A non-finite norm (a NaN or inf anywhere in the gradients) skips the step, as AMP's GradScaler does:
+    one bad batch must not write NaN into every weight (the loss watch reports the loss itself)."""
     norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
-    optimizer.step()
+    if torch.isfinite(norm):
+        optimizer.step()
     if scheduler is not None:
         scheduler.step()
     optimizer.zero_grad(set_to_none=True)
