@@ -82,3 +82,20 @@ def test_ema_ramps_up_and_round_trips():
     ema.copy_to_params()
     assert torch.equal(p.detach(), ema.shadow[0])
     assert not EMA([p], 0.0).enabled
+
+
+def test_stage3_augments_its_supervised_batches_only_when_asked():
+    import dataclasses
+
+    from avavla.training.config import TrainConfig
+    from avavla.training.pipeline import ppo_augment
+    from avavla.utils.fake import fake_obs
+
+    cfg = TrainConfig.preset_config("tiny")
+    assert ppo_augment(cfg, 0) is None  # default: batches as stored
+    cfg = dataclasses.replace(cfg, ppo=dataclasses.replace(cfg.ppo, augment=True))
+    cfg = dataclasses.replace(cfg, bc=dataclasses.replace(cfg.bc, augment_shift=4))
+    batch = {k: torch.as_tensor(v) if k != "task" else v for k, v in fake_obs(cfg.model, 8, with_action=True).items()}
+    out = ppo_augment(cfg, 0)(batch)
+    key = next(k for k in batch if k.startswith("observation.images."))
+    assert not torch.equal(out[key], batch[key]) and torch.equal(out["action"], batch["action"])

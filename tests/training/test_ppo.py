@@ -250,6 +250,28 @@ def test_target_kl_stops_the_update_before_the_policy_moves_far():
         PPOConfig(target_kl=0.0)
 
 
+def test_the_ema_follows_every_policy_step_and_not_the_critics():
+    from avavla.training.supervised import EMA
+
+    policy = tiny_policy()
+    cfg = PPOConfig(reasoning_steps=2, lr_policy=1e-3, epochs=2, minibatch_size=4, rollout_actions="sample")
+    rollout, _ = bandit_rollout(policy, policy_obs(policy.config, 8), cfg)
+    with frozen(policy.model.exit_gate):
+        optimizers, params = make_optimizers(policy, cfg)
+        ema = EMA(params["policy_optimizer"], 0.99)
+        start = [p.detach().clone() for p in params["policy_optimizer"]]
+        policy.train()
+        metrics = ppo_update(PPOLoss(policy, cfg), optimizers, params, rollout, cfg, ema=ema)
+        assert ema.updates == metrics["charts/update_steps"] == 4
+        ppo_update(PPOLoss(policy, cfg), optimizers, params, rollout, cfg, critic_only=True, ema=ema)
+    assert ema.updates == 4  # the critic's warm-up steps leave it alone
+    moved = [(s - p).abs().max() for s, p in zip(ema.shadow, start)]
+    raw = [(p.detach() - q).abs().max() for p, q in zip(params["policy_optimizer"], start)]
+    assert 0 < max(moved) < max(raw)  # the average trails the raw weights
+    with pytest.raises(ValueError, match="ema_decay"):
+        PPOConfig(ema_decay=1.0)
+
+
 def test_reasoning_decisions_earn_no_reward_by_default():
     policy = tiny_policy()
     dec = sample_step(policy, policy_obs(policy.config, 3), 2)
@@ -320,7 +342,8 @@ class Killed(Exception):
 def test_run_ppo_on_reach_logs_checkpoints_and_resumes(tmp_path, monkeypatch):
     train = TrainConfig.preset_config("tiny")
     # max_episode_steps=10: episodes end within each iteration of 8 control steps x 2 env steps
-    cfg = dataclasses.replace(train.ppo, iterations=2, ckpt_every=1, max_episode_steps=10)
+    # ema_decay: the EMA is checkpointed and comes back on resume with the optimisers
+    cfg = dataclasses.replace(train.ppo, iterations=2, ckpt_every=1, max_episode_steps=10, ema_decay=0.9)
     policy = AVAPolicy(train.model.with_overrides({"action_head": "gaussian"}))
     gate = {k: v.clone() for k, v in policy.model.exit_gate.state_dict().items()}
 

@@ -98,6 +98,9 @@ def test_self_imitation_steps_move_the_policy_to_the_replayed_actions():
         second = self_imitation_update(loss_fn, optimizers, params, replay, cfg)
     assert first["charts/replay_decisions"] == 16
     assert second["losses/self_imitation_loss"] < 0.5 * first["losses/self_imitation_loss"], (first, second)
+    seen = []
+    self_imitation_update(loss_fn, optimizers, params, replay, cfg, augment=lambda b: seen.append(b) or b)
+    assert len(seen) == cfg.self_imitation_steps and len(seen[0]["task"]) == 16  # every replay batch augmented
     off = self_imitation_update(loss_fn, optimizers, params, SuccessReplay(10, c.chunk_size), cfg)
     assert "losses/self_imitation_loss" not in off  # an empty replay takes no step
     with pytest.raises(ValueError, match="grouped"):

@@ -145,6 +145,12 @@ class PPOConfig:
     # the env executed (with the demonstrations' BC term beside it when bc_coef > 0); 0: off
     self_imitation_steps: int = 0
     self_imitation_capacity: int = 10_000  # decisions the success replay keeps (FIFO; ~25 kB each at 2 x 64 px)
+    # the supervised terms' batches (bc_coef's demonstrations, the self-imitation replay) augmented as Stage 1's
+    # are (bc.augment_shift, bc.paraphrase, bc.word_dropout); False: as stored
+    augment: bool = False
+    # EMA of the policy's weights over its optimiser steps, saved as the stage's policy (as Stages 1-2 do);
+    # rollouts and updates use the raw weights. 0: off, the last iterate is saved
+    ema_decay: float = 0.0
     max_episode_steps: int = 500  # env step limit during rollouts (the evaluation protocol's horizon)
     log_every: int = 1  # iterations between log.jsonl lines
     ckpt_every: int = 5  # iterations between resumable checkpoints
@@ -165,6 +171,8 @@ class PPOConfig:
             )
         if not 0 < self.group_gamma <= 1:
             raise ValueError(f"ppo.group_gamma={self.group_gamma}: expected a discount in (0, 1]")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ppo.ema_decay={self.ema_decay}: expected 0 (off) <= decay < 1")
         if self.self_imitation_steps < 0 or self.self_imitation_capacity < 1:
             raise ValueError(
                 f"ppo.self_imitation_steps={self.self_imitation_steps}, ppo.self_imitation_capacity="

@@ -77,6 +77,18 @@ def _initial_policy(cfg: TrainConfig, stage: str, out: Path, device: str, data) 
     return AVAPolicy.from_pretrained(path, device=device)
 
 
+def ppo_augment(cfg: TrainConfig, seed: int):
+    """ppo.augment: Stage 3's supervised batches augmented with Stage 1's settings (a batch -> a copy), else None."""
+    if not cfg.ppo.augment:
+        return None
+    import torch
+
+    from avavla.training.augment import augment_batch
+
+    gen, b = torch.Generator().manual_seed(seed * 1_000_003 + 7), cfg.bc
+    return lambda batch: augment_batch(batch, b.augment_shift, b.paraphrase, b.word_dropout, gen)
+
+
 def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, data) -> dict:
     if stage in ("bc", "warmup"):
         return run_supervised(
@@ -90,7 +102,8 @@ def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, d
         if cfg.ppo.bc_coef > 0:
             train_ds = data()[0]
             demos = batches(train_ds, cfg.bc.batch_size, run, weights=frame_weights(train_ds, cfg.data.sampling))
-        return run_ppo(policy, cfg.ppo, run, resolve_suite(cfg.suite), demos=demos)
+        augment = ppo_augment(cfg, run.rank_seed)
+        return run_ppo(policy, cfg.ppo, run, resolve_suite(cfg.suite), demos=demos, augment=augment)
     from avavla.training.calibrate import run_calibrate
 
     train_ds, val_ds = data()  # held-out episodes exist: check_preconditions refused a run without them

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections import defaultdict
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 import torch
@@ -28,6 +28,7 @@ from avavla.training.config import PPOConfig
 from avavla.training.ppo_rollout import Decisions, EnvRunner, Rollout, unroll_decisions
 from avavla.training.run import StageRun, clip_and_step, frozen
 from avavla.training.self_imitation import SuccessReplay
+from avavla.training.supervised import EMA
 from avavla.utils.threads import torch_threads
 
 
@@ -163,9 +164,11 @@ def ppo_update(
     cfg: PPOConfig,
     demos: Iterator[dict] | None = None,
     critic_only: bool = False,
+    ema: EMA | None = None,
 ) -> dict:
     """cfg.epochs passes over minibatches of cfg.minibatch_size control steps; mean stats by name.
-    critic_only: the critic learns, the policy does not move (warm-up of a fresh critic)."""
+    critic_only: the critic learns, the policy does not move (warm-up of a fresh critic).
+    ema: updated after every policy step."""
     advantages, returns = rollout.advantages(cfg.gamma, cfg.gae_lambda, cfg.lambda_within_step)  # (T, N, K+1)
     stats = defaultdict(list)
     stepping = {k: v for k, v in optimizers.items() if not critic_only or k == "critic_optimizer"}
@@ -194,6 +197,8 @@ def ppo_update(
                 stats[name.replace("optimizer", "grad_norm")].append(
                     clip_and_step(optimizer, params[name], cfg.grad_clip)
                 )
+            if ema is not None and not critic_only:
+                ema.update()
             n_steps += 1
         if stopped:
             break
@@ -212,18 +217,24 @@ def self_imitation_update(
     replay: SuccessReplay,
     cfg: PPOConfig,
     demos: Iterator[dict] | None = None,
+    augment: Callable[[dict], dict] | None = None,
+    ema: EMA | None = None,
 ) -> dict:
-    """cfg.self_imitation_steps policy-optimiser steps on replay batches of cfg.minibatch_size (and a demo
-    batch each when demos are given); every rank steps alike, or none does while any rank's replay is empty."""
+    """cfg.self_imitation_steps policy-optimiser steps on replay batches of cfg.minibatch_size (augmented when
+    augment is given; and a demo batch each when demos are given); every rank steps alike, or none does while
+    any rank's replay is empty. ema: updated after every step."""
     out = {"charts/replay_decisions": len(replay), "charts/replay_episodes": replay.episodes}
     if not cfg.self_imitation_steps or _mean_over_ranks(torch.tensor(float(len(replay) > 0))) < 1:
         return out
     losses = []
     for _ in range(cfg.self_imitation_steps):
         demo = next(demos) if demos is not None else None
-        terms, stats = loss_fn(None, demo, False, replay.sample(cfg.minibatch_size))
+        batch = replay.sample(cfg.minibatch_size)
+        terms, stats = loss_fn(None, demo, False, augment(batch) if augment is not None else batch)
         sum(terms.values()).backward()
         clip_and_step(optimizers["policy_optimizer"], params["policy_optimizer"], cfg.grad_clip)
+        if ema is not None:
+            ema.update()
         losses.append(float(stats["self_imitation_loss"]))
     out["losses/self_imitation_loss"] = float(np.mean(losses))
     return out
@@ -257,6 +268,8 @@ def train_iteration(
     world_size: int = 1,
     critic_only: bool = False,
     replay: SuccessReplay | None = None,
+    augment: Callable[[dict], dict] | None = None,
+    ema: EMA | None = None,
 ) -> tuple[dict, int]:
     """One rollout (eval mode, no grad) and one update (train mode): (metrics, env steps on this rank);
     with a replay, its successful episodes join it and the self-imitation steps follow the update."""
@@ -265,10 +278,10 @@ def train_iteration(
     rollout, episodes, env_steps = envs.collect_groups(policy) if cfg.advantage == "grouped" else envs.collect(policy)
     t1 = time.perf_counter()
     policy.train()
-    metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg, demos, critic_only)
+    metrics = ppo_update(loss_fn, optimizers, params, rollout, cfg, demos, critic_only, ema)
     if replay is not None and rollout.success is not None:
         replay.add(rollout, rollout.success, policy.normalizer.unaction)
-        metrics.update(self_imitation_update(loss_fn, optimizers, params, replay, cfg, demos))
+        metrics.update(self_imitation_update(loss_fn, optimizers, params, replay, cfg, demos, augment, ema))
     for optimizer in optimizers.values():
         optimizer.zero_grad(set_to_none=True)  # a critic-only update leaves the policy's gradients behind
     t2 = time.perf_counter()
@@ -334,11 +347,13 @@ def run_ppo(
     tasks: list[str],
     demos: Iterable[dict] | None = None,
     async_envs: bool = True,
+    augment: Callable[[dict], dict] | None = None,
 ) -> dict:
     """Train `policy` in place for cfg.iterations (resuming a killed run of this stage); last metrics.
 
-    The caller loads the policy from run.dir / "policy" when resuming; here the optimisers, RNG
-    and iteration come back. async_envs=False steps the envs in-process (tests).
+    The caller loads the policy from run.dir / "policy" when resuming; here the optimisers, EMA, RNG
+    and iteration come back. async_envs=False steps the envs in-process (tests). augment maps a
+    supervised batch (demos, replay) to an augmented copy (ppo.augment; the pipeline builds it).
     """
     if cfg.reasoning_steps == 0:  # default: the policy's K_max
         cfg = dataclasses.replace(cfg, reasoning_steps=policy.max_steps)
@@ -349,7 +364,9 @@ def run_ppo(
     # g_omega is calibrated in Stage 4, not trained here
     with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
         optimizers, params = make_optimizers(policy, cfg)
-        start = run.resume(optimizers) if status else 0
+        ema = EMA(params["policy_optimizer"], cfg.ema_decay)
+        objects = {**optimizers, "ema": ema} if ema.enabled else optimizers
+        start = run.resume(objects) if status else 0
         if not status:
             set_action_log_std(policy, cfg)
         # every rank was seeded alike for identical weights, and a resume restores rank 0's RNG:
@@ -358,6 +375,8 @@ def run_ppo(
         env_steps = int((status or {}).get("metrics", {}).get("charts/env_steps", 0))
         loss_fn = run.wrap(PPOLoss(policy, cfg))
         bc = _cycle(demos) if cfg.bc_coef > 0 else None
+        if bc is not None and augment is not None:
+            bc = map(augment, bc)
         replay = None
         if cfg.self_imitation_steps:
             replay = SuccessReplay(cfg.self_imitation_capacity, policy.config.chunk_size)
@@ -386,6 +405,8 @@ def run_ppo(
                         run.dist.world_size,
                         critic_only=cfg.advantage == "gae" and it < cfg.critic_warmup_iterations,
                         replay=replay,
+                        augment=augment,
+                        ema=ema if ema.enabled else None,
                     )
                     env_steps += steps * run.dist.world_size
                     metrics["charts/env_steps"] = env_steps
@@ -397,8 +418,10 @@ def run_ppo(
                     if step % cfg.log_every == 0 or step == cfg.iterations:
                         run.log(step, metrics)
                     if step % cfg.ckpt_every == 0 and step < cfg.iterations:
-                        run.save(policy, step, done=False, objects=optimizers, metrics=metrics)
+                        run.save(policy, step, done=False, objects=objects, metrics=metrics)
         finally:
             envs.close()
-        run.save(policy, cfg.iterations, done=True, objects=optimizers, metrics=metrics)
+        if ema.enabled:
+            ema.copy_to_params()  # the average is the stage's policy
+        run.save(policy, cfg.iterations, done=True, objects=objects, metrics=metrics)
     return metrics
