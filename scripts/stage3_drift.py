@@ -23,7 +23,7 @@ import torch
 from avavla.policy import AVAPolicy
 from avavla.training.augment import augment_batch
 from avavla.training.config import TrainConfig
-from avavla.training.pipeline import _datasets
+from avavla.training.pipeline import split_datasets
 from avavla.training.ppo import PPOLoss, make_optimizers
 from avavla.training.run import JsonlLogger, StageRun, clip_and_step, frozen
 from avavla.training.supervised import EMA, batches, frame_weights, validation_loss
@@ -38,7 +38,7 @@ def main() -> None:
     torch.manual_seed(0)
     cfg = TrainConfig.load(args.run / "train_config.json")
     split = json.loads((args.run / "split.json").read_text())
-    train_ds, val_ds = _datasets(cfg, split)
+    train_ds, val_ds = split_datasets(cfg, split)
     start = AVAPolicy.from_pretrained(args.run / "warmup" / "policy")
     val = lambda p: validation_loss(p, val_ds, cfg.warmup, args.val_batches)["val/final_depth_loss"]  # noqa: E731
     rows = {"warmup (start)": val(start)}

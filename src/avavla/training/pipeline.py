@@ -43,7 +43,8 @@ def check_stages(policy: str, stages: list[str]) -> None:
         )
 
 
-def _datasets(cfg: TrainConfig, split: dict):
+def split_datasets(cfg: TrainConfig, split: dict):
+    """(train, validation or None) DemoDatasets of the run's split.json episodes."""
     from avavla.data import DemoDataset
 
     root = dataset_root(cfg)
@@ -146,7 +147,7 @@ def train(
 
     def data():
         if "ds" not in cache:
-            cache["ds"] = _datasets(cfg, split)
+            cache["ds"] = split_datasets(cfg, split)
         return cache["ds"]
 
     results, policy = {}, None

@@ -406,7 +406,7 @@ def run_ppo(
                         critic_only=cfg.advantage == "gae" and it < cfg.critic_warmup_iterations,
                         replay=replay,
                         augment=augment,
-                        ema=ema if ema.enabled else None,
+                        ema=ema,  # a disabled EMA's update is a no-op
                     )
                     env_steps += steps * run.dist.world_size
                     metrics["charts/env_steps"] = env_steps
