@@ -89,6 +89,25 @@ def test_ddp_ppo_target_kl_stops_every_rank_at_the_same_minibatch(tmp_path):
     assert all(torch.equal(p0[k], p1[k]) for k in p0), "ranks diverged"
 
 
+def test_ddp_self_imitation_steps_alike_on_every_rank(tmp_path):
+    """Self-imitation under DDP: while one rank's replay is empty no rank steps (a rank stepping alone would
+    hang DDP's all-reduce); once both hold successes both take every step and their weights stay identical."""
+    script = tmp_path / "sil_worker.py"
+    script.write_text(SIL_WORKER)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29520"]
+    res = subprocess.run([*cmd, str(script), str(tmp_path)], capture_output=True, text=True, timeout=180, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+    (p0, m0), (p1, m1) = (torch.load(tmp_path / f"sil{r}.pt") for r in (0, 1))
+    init = torch.load(tmp_path / "sil_init.pt")
+    (one_empty0, both0), (one_empty1, both1) = m0, m1
+    assert one_empty0["charts/replay_decisions"] == 8 and one_empty1["charts/replay_decisions"] == 0
+    assert "losses/self_imitation_loss" not in one_empty0 and "losses/self_imitation_loss" not in one_empty1
+    assert "losses/self_imitation_loss" in both0 and "losses/self_imitation_loss" in both1
+    assert all(torch.equal(p0[k], p1[k]) for k in p0), "ranks diverged"
+    assert any(not torch.equal(p0[k], init[k]) for k in p0), "self-imitation changed nothing"
+
+
 PPO_WORKER = """
 import sys
 from pathlib import Path
@@ -155,6 +174,54 @@ if d.is_main:
     torch.save(init, out / "init0.pt")
 run_supervised(policy, cfg.bc, run, ds)
 torch.save(policy.state_dict(), out / f"params{d.rank}.pt")
+dist.barrier()
+dist.destroy_process_group()
+"""
+
+
+SIL_WORKER = """
+import sys
+from pathlib import Path
+import torch, torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel as DDP
+from avavla.config import AVAConfig
+from avavla.policy import AVAPolicy
+from avavla.training.config import PPOConfig
+from avavla.training.ppo import PPOLoss, make_optimizers, self_imitation_update
+from avavla.training.run import frozen, init_distributed
+from avavla.training.self_imitation import SuccessReplay
+from avavla.utils.fake import fake_obs
+
+out = Path(sys.argv[1])
+d = init_distributed("cpu")
+torch.manual_seed(0)
+policy = AVAPolicy(AVAConfig.preset("tiny", action_head="gaussian"))
+c = policy.config
+if d.rank == 0:
+    torch.save(policy.state_dict(), out / "sil_init.pt")
+cfg = PPOConfig(advantage="grouped", group_size=2, reasoning_steps=2, minibatch_size=4, lr_policy=1e-3,
+                self_imitation_steps=3)
+
+
+def filled(seed):
+    torch.manual_seed(seed)
+    replay = SuccessReplay(capacity=100, chunk_size=c.chunk_size)
+    obs = fake_obs(c, 8)
+    replay.data = {k: torch.as_tensor(v) for k, v in obs.items() if k != "task"}
+    replay.data["action"] = torch.rand(8, c.chunk_size, c.action_dim)
+    replay.data["action_is_pad"] = torch.zeros(8, c.chunk_size, dtype=torch.bool)
+    replay.tasks = list(obs["task"])
+    return replay
+
+
+with frozen(policy.model.exit_gate):
+    optimizers, params = make_optimizers(policy, cfg)
+    loss_fn = DDP(PPOLoss(policy, cfg), find_unused_parameters=True)
+    policy.train()
+    mine = filled(1 + d.rank)  # each rank its own successes
+    one_empty = self_imitation_update(loss_fn, optimizers, params, mine if d.rank == 0 else SuccessReplay(10, 8), cfg)
+    both = self_imitation_update(loss_fn, optimizers, params, mine, cfg)
+torch.save((policy.state_dict(), (one_empty, both)), out / f"sil{d.rank}.pt")
 dist.barrier()
 dist.destroy_process_group()
 """
