@@ -1,6 +1,7 @@
 """Each of the twelve experiments end to end on the tiny scale (conftest.py): trains what it needs through
 the shared cache, evaluates on Meta-World, writes results.json, table.md and plots."""
 
+import dataclasses
 import json
 import os
 
@@ -111,3 +112,19 @@ def test_rerun_computes_nothing_and_recipes_share_checkpoints(tiny_scale, out, c
     assert os.path.samefile(full.run / weights, no_smooth.run / weights)  # one BC run, linked into both
     state = json.loads((ctx.checkpoint("no_rl", 0).run / "ppo" / "trainer_state.json").read_text())
     assert state["done"] and "skipped" in state["metrics"]["skipped"]
+
+
+def test_cli_data_trains_on_the_given_dataset(tiny_scale, out, cache, monkeypatch, capsys):
+    from avavla.experiments import SCALES
+    from avavla.experiments.cli import cli_main
+
+    # the tiny scale with no dataset of its own: --data gives it the one every other test trained on, so the
+    # checkpoints and cells are the ones found in the session's cache and nothing is collected
+    monkeypatch.setitem(SCALES, "tiny", dataclasses.replace(tiny_scale, data_root=None))
+    argv = ["latent-distance", "--scale", "tiny", "--seeds", "0", "--out", str(out), "--cache", str(cache.root)]
+    assert cli_main([*argv, "--data", tiny_scale.data_root, "--no-progress"]) == 0
+    saved = json.loads((out / "latent-distance" / "results.json").read_text())
+    assert saved["data_root"] == tiny_scale.data_root and saved["command"].endswith(f"--data {tiny_scale.data_root}")
+    assert not (cache.root / "data").exists()  # not collected
+    with pytest.raises(SystemExit, match="--data: .*is not a dataset.*meta/info.json"):
+        cli_main([*argv, "--data", str(out / "nowhere")])

@@ -135,7 +135,10 @@ class Cache:
         meta = [root / "meta" / name for name in ("info.json", "stats.json")]
         missing = [str(p) for p in meta if not p.is_file()]
         if missing:
-            raise ValueError(f"data_root={str(root)!r} is not a dataset: missing {missing}")
+            raise ValueError(
+                f"{str(root)!r} is not a dataset (a LeRobot-format folder, e.g. from `avavla collect`): "
+                f"missing {missing}"
+            )
         return root, {"files": {p.name: hashlib.sha256(p.read_bytes()).hexdigest()[:16] for p in meta}}
 
     # ------------------------------------------------------------------ checkpoints

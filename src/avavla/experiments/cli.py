@@ -4,6 +4,7 @@
     avavla experiment main --scale demo                        # minutes on 2 CPU cores
     avavla experiment ablation --scale full --seeds 0,1,2      # the real run (MT10)
     avavla experiment all --scale demo                         # every experiment, in the paper's order
+    avavla experiment probes --scale full --data data/mt10     # train on demonstrations collected before
 
 Writes OUT/NAME/results.json, table.md and plots/*.png; datasets, checkpoints and finished cells go
 to the cache (OUT/cache, shared by every experiment), so a killed run continues where it stopped and
@@ -13,6 +14,7 @@ experiments that need the same policy train it once. `avavla report OUT` puts ev
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import shlex
 import sys
 
@@ -27,6 +29,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", help="comma-separated training seeds (default: the scale's; seeds: 0,1,2)")
     p.add_argument("--out", help="results folder (default runs/experiments/<scale>)")
     p.add_argument("--cache", help="datasets, checkpoints and cells (default OUT/cache)")
+    p.add_argument(
+        "--data",
+        help="an existing dataset of the scale's first suite (e.g. from `avavla collect`) instead of collecting "
+        "one; checkpoints are keyed by its metadata, so they are not shared with runs on collected data",
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -62,14 +69,22 @@ def cli_main(argv: list[str]) -> int:
         scale = get_scale(args.scale)
         names = list(EXPERIMENTS) if args.name == "all" else [lookup("experiment", args.name, EXPERIMENTS).name]
         given = parse_seeds(args.seeds) if args.seeds else None
+        if args.data:
+            try:
+                Cache.given(args.data)  # a clear error now, not after the first experiment's other cells
+            except ValueError as exc:
+                raise ValueError(f"--data: {exc}") from None
+            scale = dataclasses.replace(scale, data_root=args.data)
     except ValueError as exc:
         raise SystemExit(f"avavla experiment: {exc}") from None
     out = args.out or f"runs/experiments/{scale.name}"
     cache = Cache(args.cache or f"{out}/cache", progress=not args.no_progress)
     for name in names:
         seeds = given or (scale.seeds_experiment if name == "seeds" else scale.seeds)
-        command = f"avavla experiment {name} --scale {scale.name} --seeds {','.join(map(str, seeds))} --out {out}" + (
-            f" --cache {args.cache}" if args.cache else ""
+        command = (
+            f"avavla experiment {name} --scale {scale.name} --seeds {','.join(map(str, seeds))} --out {out}"
+            + (f" --cache {args.cache}" if args.cache else "")
+            + (f" --data {args.data}" if args.data else "")
         )
         try:
             results = run_experiment(EXPERIMENTS[name], scale, seeds, out, cache, not args.no_progress, command)
