@@ -14,7 +14,7 @@ from avavla.experiments.measure import latent_trace
 from avavla.experiments.paper import vs
 from avavla.experiments.plots import distance_trace, per_depth
 from avavla.experiments.runner import Result
-from avavla.experiments.tables import finish, fmt, markdown, paper_col, value_claim
+from avavla.experiments.tables import claim, finish, fmt, markdown, paper_col, value_claim
 
 RIDGE = 1.0  # L2 weight of every probe, on standardised features
 NEAR_ZERO = 1e-3  # the paper's near-zero threshold on ||z_{k+1} - z_k||^2
@@ -34,18 +34,58 @@ def ridge_fit(x: np.ndarray, y: np.ndarray, lam: float = RIDGE):
     return lambda q: np.c_[(q - mu) / sd, np.ones(len(q))] @ w
 
 
-def probe_metrics(z_train: np.ndarray, z_val: np.ndarray, train: dict, val: dict) -> dict:
-    """End-effector MAE (cm), gripper accuracy (%) and progress R^2 of linear probes from z (N, Dz)."""
+def probe_errors(z_train: np.ndarray, z_val: np.ndarray, train: dict, val: dict) -> dict:
+    """Per held-out frame, the errors of linear probes from z (N, Dz): end-effector absolute error (cm, mean over
+    xyz), gripper state right or wrong, squared progress error; with the progress truth (R^2's denominator)."""
     ee = ridge_fit(z_train, train["label.ee_pos"])(z_val)  # (N, 3)
     grip = ridge_fit(z_train, train["label.gripper_closed"].astype(float))(z_val) > 0.5
     prog = ridge_fit(z_train, train["label.progress"])(z_val)
-    truth = val["label.progress"]
-    r2 = 1.0 - np.sum((prog - truth) ** 2) / max(np.sum((truth - truth.mean()) ** 2), 1e-12)
     return {
-        "ee_mae_cm": 100.0 * float(np.abs(ee - val["label.ee_pos"]).mean()),
-        "gripper_acc": 100.0 * float((grip == val["label.gripper_closed"].astype(bool)).mean()),
-        "progress_r2": float(r2),
+        "ee_err_cm": 100.0 * np.abs(ee - val["label.ee_pos"]).mean(1),
+        "grip_ok": (grip == val["label.gripper_closed"].astype(bool)).astype(np.float64),
+        "prog_sq_err": (prog - val["label.progress"]) ** 2,
+        "prog_truth": np.asarray(val["label.progress"], np.float64),
     }
+
+
+def metrics_of(errors: dict, rows: np.ndarray | slice = slice(None)) -> dict:
+    """End-effector MAE (cm), gripper accuracy (%) and progress R^2 of probe_errors' frames `rows`."""
+    truth = errors["prog_truth"][rows]
+    return {
+        "ee_mae_cm": float(np.mean(errors["ee_err_cm"][rows])),
+        "gripper_acc": 100.0 * float(np.mean(errors["grip_ok"][rows])),
+        "progress_r2": float(
+            1.0 - np.sum(errors["prog_sq_err"][rows]) / max(np.sum((truth - truth.mean()) ** 2), 1e-12)
+        ),
+    }
+
+
+def probe_metrics(z_train: np.ndarray, z_val: np.ndarray, train: dict, val: dict) -> dict:
+    """End-effector MAE (cm), gripper accuracy (%) and progress R^2 of linear probes from z (N, Dz)."""
+    return metrics_of(probe_errors(z_train, z_val, train, val))
+
+
+def paired_probe_diff(a: list[dict], b: list[dict], metric: str, n_boot: int = 2000, seed: int = 0) -> dict | None:
+    """b - a of one probe metric over the same held-out frames (a list of per-seed {"episode", "errors"}), with
+    a 95% bootstrap interval that resamples whole held-out episodes (frames of one episode are correlated)
+    independently per seed, the difference averaged over seeds. None when the frames differ."""
+    rng = np.random.default_rng(seed)
+    point, draws, episodes = [], np.zeros(n_boot), 0
+    for fa, fb in zip(a, b, strict=True):
+        ep = np.asarray(fa["episode"])
+        if not np.array_equal(ep, np.asarray(fb["episode"])):
+            return None
+        ea, eb = ({k: np.asarray(v) for k, v in f["errors"].items()} for f in (fa, fb))
+        point.append(metrics_of(eb)[metric] - metrics_of(ea)[metric])
+        ids = np.unique(ep)
+        rows_of = [np.flatnonzero(ep == i) for i in ids]
+        episodes += len(ids)
+        for j in range(n_boot):
+            rows = np.concatenate([rows_of[i] for i in rng.integers(0, len(ids), len(ids))])
+            draws[j] += metrics_of(eb, rows)[metric] - metrics_of(ea, rows)[metric]
+    draws /= len(a)
+    lo, hi = np.percentile(draws, [2.5, 97.5])
+    return {"diff": float(np.mean(point)), "ci95": [float(lo), float(hi)], "n_pairs": episodes}
 
 
 def chance(train: dict, val: dict) -> dict:
@@ -65,18 +105,46 @@ def chance(train: dict, val: dict) -> dict:
 def _probe_cell(ctx, recipe: str, seed: int) -> dict:
     def compute(folder):
         train, val = latent_trace(ctx, recipe, seed, "train"), latent_trace(ctx, recipe, seed, "val")
-        per_depth_ = [probe_metrics(train["z"][:, k], val["z"][:, k], train, val) for k in range(train["z"].shape[1])]
+        errors = [probe_errors(train["z"][:, k], val["z"][:, k], train, val) for k in range(train["z"].shape[1])]
         return {
-            "per_depth": per_depth_,
+            "per_depth": [metrics_of(e) for e in errors],
+            "frame_errors": [{k: v.tolist() for k, v in e.items()} for e in errors],  # for paired intervals
+            "val_episode": val["episode_index"].tolist(),
             "chance": chance(train, val),
             "n_train": len(train["z"]),
             "n_val": len(val["z"]),
             "val_episodes": int(len(np.unique(val["episode_index"]))),
         }
 
-    return ctx.cell(
-        "probe", {"checkpoint": ctx.checkpoint(recipe, seed).key, "frames": ctx.scale.frames, "ridge": RIDGE}, compute
+    key = {"checkpoint": ctx.checkpoint(recipe, seed).key, "frames": ctx.scale.frames, "ridge": RIDGE, "per_frame": 1}
+    return ctx.cell("probe", key, compute)
+
+
+def _frames_at(cells: list[dict], depth: int) -> list[dict]:
+    return [{"episode": c["val_episode"], "errors": c["frame_errors"][depth]} for c in cells]
+
+
+# what "better" means for each probe: the sign of (better - worse) a claim expects
+BETTER = {"ee_mae_cm": -1.0, "gripper_acc": 1.0, "progress_r2": 1.0}
+UNITS = {"ee_mae_cm": (" cm", ".2f"), "gripper_acc": (" points", ".1f"), "progress_r2": ("", ".3f")}
+
+
+def _probe_claim(text: str, paper: str, cells: dict, figures: dict, better: str, worse: str, metric: str) -> dict:
+    """The paper's claim that `better`'s latent reads `metric` better than `worse`'s, on a paired interval."""
+    diff = paired_probe_diff(
+        _frames_at(cells[worse], figures[worse]["depth_read"]),
+        _frames_at(cells[better], figures[better]["depth_read"]),
+        metric,
     )
+    unit, spec = UNITS[metric]
+    ours = f"{figures[better][metric]:{spec}} vs {figures[worse][metric]:{spec}}{unit}"
+    if diff is None:
+        return claim(text, paper, None, ours=ours + " (different frames: not paired)")
+    sign = BETTER[metric]  # oriented so that > 0 means `better` is better, as claim() expects
+    lo, hi = sorted(sign * x for x in diff["ci95"])
+    oriented = {**diff, "diff": sign * diff["diff"], "ci95": [lo, hi]}
+    ours += f", better by {oriented['diff']:+{spec}} ({lo:+{spec}} to {hi:+{spec}}){unit}"
+    return claim(text, paper, oriented, expect="higher", ours=ours)
 
 
 def probes(ctx) -> Result:
@@ -118,31 +186,32 @@ def probes(ctx) -> Result:
             "",
         ]
     )
-    f, n = figures["full"], figures["no_rl"]
     claims = [
-        value_claim(
+        _probe_claim(
             "RL denoising makes the latent more readable: lower end-effector MAE than w/o RL",
             vs("probes", "full", "no_rl", "ee_mae_cm", " cm"),
-            f"{f['ee_mae_cm']:.2f} vs {n['ee_mae_cm']:.2f} cm",
-            f["ee_mae_cm"] < n["ee_mae_cm"],
+            cells,
+            figures,
+            "full",
+            "no_rl",
+            "ee_mae_cm",
         ),
-        value_claim(
+        _probe_claim(
             "... higher progress R^2 than w/o RL",
             vs("probes", "full", "no_rl", "progress_r2"),
-            f"{f['progress_r2']:.2f} vs {n['progress_r2']:.2f}",
-            f["progress_r2"] > n["progress_r2"],
-        ),
-        value_claim(
-            "the full latent beats BC's on every probe",
-            "; ".join(vs("probes", "full", "bc", m) for m in ("ee_mae_cm", "gripper_acc", "progress_r2")),
-            f"{f['ee_mae_cm']:.2f}/{f['gripper_acc']:.1f}/{f['progress_r2']:.2f} vs "
-            f"{figures['bc']['ee_mae_cm']:.2f}/{figures['bc']['gripper_acc']:.1f}/"
-            f"{figures['bc']['progress_r2']:.2f}",
-            f["ee_mae_cm"] < figures["bc"]["ee_mae_cm"]
-            and f["gripper_acc"] > figures["bc"]["gripper_acc"]
-            and f["progress_r2"] > figures["bc"]["progress_r2"],
+            cells,
+            figures,
+            "full",
+            "no_rl",
+            "progress_r2",
         ),
     ]
+    for m, what in (("ee_mae_cm", "end-effector MAE"), ("gripper_acc", "gripper accuracy"), ("progress_r2", "R^2")):
+        claims.append(
+            _probe_claim(
+                f"the full latent beats BC's: {what}", vs("probes", "full", "bc", m), cells, figures, "full", "bc", m
+            )
+        )
     c0 = cells["full"][0]
     head = [
         "latent",
@@ -158,6 +227,8 @@ def probes(ctx) -> Result:
         f"ridge probes (L2 {RIDGE} on standardised z) fitted on {c0['n_train']} frames of the training episodes, "
         f"scored on {c0['n_val']} frames of {c0['val_episodes']} held-out episodes (seed {ctx.seeds[0]}); means "
         "over seeds",
+        "claims compare the same held-out frames; their 95% intervals resample whole held-out episodes (2,000 "
+        "bootstrap draws), since frames of one episode are correlated",
         "BC is read at z_1, the depth it acts at; latent variants at z_K; the plot has every depth",
         "labels are hindsight labels from the privileged state (data/labels.py); the policy never saw them",
     ]
