@@ -65,24 +65,26 @@ def probe_metrics(z_train: np.ndarray, z_val: np.ndarray, train: dict, val: dict
     return metrics_of(probe_errors(z_train, z_val, train, val))
 
 
-def paired_probe_diff(a: list[dict], b: list[dict], metric: str, n_boot: int = 2000, seed: int = 0) -> dict | None:
-    """b - a of one probe metric over the same held-out frames (a list of per-seed {"episode", "errors"}), with
-    a 95% bootstrap interval that resamples whole held-out episodes (frames of one episode are correlated)
-    independently per seed, the difference averaged over seeds. None when the frames differ."""
+def paired_frame_diff(a: list[dict], b: list[dict], stat, n_boot: int = 2000, seed: int = 0) -> dict | None:
+    """b - a of stat(values, rows) over the same held-out frames (a and b: per-seed {"episode": (N,), "values":
+    {name: (N, ...)}}), with a 95% bootstrap interval that resamples whole held-out episodes (frames of one
+    episode are correlated) independently per seed, the difference averaged over seeds. None when the frames
+    differ."""
     rng = np.random.default_rng(seed)
     point, draws, episodes = [], np.zeros(n_boot), 0
     for fa, fb in zip(a, b, strict=True):
         ep = np.asarray(fa["episode"])
         if not np.array_equal(ep, np.asarray(fb["episode"])):
             return None
-        ea, eb = ({k: np.asarray(v) for k, v in f["errors"].items()} for f in (fa, fb))
-        point.append(metrics_of(eb)[metric] - metrics_of(ea)[metric])
+        va, vb = ({k: np.asarray(v) for k, v in f["values"].items()} for f in (fa, fb))
+        everything = np.arange(len(ep))
+        point.append(stat(vb, everything) - stat(va, everything))
         ids = np.unique(ep)
         rows_of = [np.flatnonzero(ep == i) for i in ids]
         episodes += len(ids)
         for j in range(n_boot):
             rows = np.concatenate([rows_of[i] for i in rng.integers(0, len(ids), len(ids))])
-            draws[j] += metrics_of(eb, rows)[metric] - metrics_of(ea, rows)[metric]
+            draws[j] += stat(vb, rows) - stat(va, rows)
     draws /= len(a)
     lo, hi = np.percentile(draws, [2.5, 97.5])
     return {"diff": float(np.mean(point)), "ci95": [float(lo), float(hi)], "n_pairs": episodes}
@@ -121,7 +123,7 @@ def _probe_cell(ctx, recipe: str, seed: int) -> dict:
 
 
 def _frames_at(cells: list[dict], depth: int) -> list[dict]:
-    return [{"episode": c["val_episode"], "errors": c["frame_errors"][depth]} for c in cells]
+    return [{"episode": c["val_episode"], "values": c["frame_errors"][depth]} for c in cells]
 
 
 # what "better" means for each probe: the sign of (better - worse) a claim expects
@@ -131,10 +133,10 @@ UNITS = {"ee_mae_cm": (" cm", ".2f"), "gripper_acc": (" points", ".1f"), "progre
 
 def _probe_claim(text: str, paper: str, cells: dict, figures: dict, better: str, worse: str, metric: str) -> dict:
     """The paper's claim that `better`'s latent reads `metric` better than `worse`'s, on a paired interval."""
-    diff = paired_probe_diff(
+    diff = paired_frame_diff(
         _frames_at(cells[worse], figures[worse]["depth_read"]),
         _frames_at(cells[better], figures[better]["depth_read"]),
-        metric,
+        lambda errors, rows: metrics_of(errors, rows)[metric],
     )
     unit, spec = UNITS[metric]
     ours = f"{figures[better][metric]:{spec}} vs {figures[worse][metric]:{spec}}{unit}"
@@ -286,6 +288,8 @@ def _distance_cell(ctx, recipe: str, seed: int) -> dict:
         frame = t["frame_index"][rows]
         return {
             **distance_stats(t["z"]),
+            "frame_distance": np.sum(np.diff(t["z"], axis=1) ** 2, axis=-1).tolist(),  # (N, K): paired intervals
+            "frame_episode": t["episode_index"].tolist(),
             "transition_ratio": ratio,
             "episode": {
                 "episode": int(ep),
@@ -295,9 +299,28 @@ def _distance_cell(ctx, recipe: str, seed: int) -> dict:
             },
         }
 
-    return ctx.cell(
-        "latent_distance", {"checkpoint": ctx.checkpoint(recipe, seed).key, "frames": ctx.scale.frames}, compute
-    )
+    key = {"checkpoint": ctx.checkpoint(recipe, seed).key, "frames": ctx.scale.frames, "per_frame": 1}
+    return ctx.cell("latent_distance", key, compute)
+
+
+def _distance_claim(text: str, paper: str, cells: dict, lower: str, higher: str, stat: str) -> dict:
+    """The paper's claim that `lower`'s latent has the smaller `stat` ("mean" distance or "near_zero_pc" share)
+    than `higher`'s, on the same held-out frames with an episode-clustered 95% interval."""
+
+    def value(v, rows):
+        d = v["d"][rows]
+        return float(d.mean()) if stat == "mean" else 100.0 * float((d < NEAR_ZERO).mean())
+
+    frames = {
+        k: [{"episode": c["frame_episode"], "values": {"d": c["frame_distance"]}} for c in cells[k]] for k in cells
+    }
+    diff = paired_frame_diff(frames[lower], frames[higher], value)  # higher - lower: > 0 when the claim holds
+    a, b = (float(np.mean([c[stat] for c in cells[k]])) for k in (lower, higher))
+    unit, spec = ("%", ".1f") if stat == "near_zero_pc" else ("", ".4g")
+    ours = f"{a:{spec}}{unit} vs {b:{spec}}{unit}"
+    if diff is not None:
+        ours += f", lower by {diff['diff']:{spec}} ({diff['ci95'][0]:{spec}} to {diff['ci95'][1]:{spec}})"
+    return claim(text, paper, diff, expect="higher", ours=ours)
 
 
 def latent_distance(ctx) -> Result:
@@ -325,17 +348,21 @@ def latent_distance(ctx) -> Result:
         )
     f = figures
     claims = [
-        value_claim(
+        _distance_claim(
             "RL lowers the near-zero share against w/o RL (no latent collapse)",
             vs("latent-distance", "full", "no_rl", "near_zero_pc", " %"),
-            f"{f['full']['near_zero_pc']:.1f}% vs {f['no_rl']['near_zero_pc']:.1f}%",
-            f["full"]["near_zero_pc"] < f["no_rl"]["near_zero_pc"],
+            cells,
+            "full",
+            "no_rl",
+            "near_zero_pc",
         ),
-        value_claim(
+        _distance_claim(
             "smoothness avoids large latent jumps: mean below w/o smoothness",
             vs("latent-distance", "full", "no_smooth", "mean"),
-            f"{f['full']['mean']:.4g} vs {f['no_smooth']['mean']:.4g}",
-            f["full"]["mean"] < f["no_smooth"]["mean"],
+            cells,
+            "full",
+            "no_smooth",
+            "mean",
         ),
     ]
     if f["full"]["transition_ratio"] is not None:
@@ -367,6 +394,8 @@ def latent_distance(ctx) -> Result:
         "training smoothness term's scale); the paper's latent is 1024 wide, ours 32 (tiny) or 128 (small), so "
         "compare ratios between rows",
         f"phase changes: the dataset's label.phase; 'near' = within {TRANSITION_WINDOW} frames",
+        "claims compare the same held-out frames; their 95% intervals resample whole held-out episodes (2,000 "
+        "bootstrap draws)",
         f"phases: {', '.join(PHASES)}",
     ]
     plot_eps = {variants[k]: cells[k][0]["episode"] for k in variants}
