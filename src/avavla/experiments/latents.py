@@ -60,11 +60,6 @@ def metrics_of(errors: dict, rows: np.ndarray | slice = slice(None)) -> dict:
     }
 
 
-def probe_metrics(z_train: np.ndarray, z_val: np.ndarray, train: dict, val: dict) -> dict:
-    """End-effector MAE (cm), gripper accuracy (%) and progress R^2 of linear probes from z (N, Dz)."""
-    return metrics_of(probe_errors(z_train, z_val, train, val))
-
-
 def paired_frame_diff(a: list[dict], b: list[dict], stat, n_boot: int = 2000, seed: int = 0) -> dict | None:
     """b - a of stat(values, rows) over the same held-out frames (a and b: per-seed {"episode": (N,), "values":
     {name: (N, ...)}}), with a 95% bootstrap interval that resamples whole held-out episodes (frames of one
