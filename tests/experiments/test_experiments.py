@@ -63,7 +63,12 @@ CHECKS = {
         and r["rows"]["no_exit"]["mean_steps"] == 6
         and r["rows"]["direct"]["mean_steps"] == 1
     ),
-    "ablation": lambda r: set(r["rows"]) == {"bc", "no_rl", "no_smooth", "no_exit", "full"} and len(r["claims"]) == 4,
+    "ablation": lambda r: (
+        set(r["rows"]) == {"bc", "no_rl", "no_smooth", "no_exit", "full"}
+        and len(r["claims"]) == 4
+        and any(n.startswith("BC (no latent reasoning, depth 1)") and n.endswith("run at depth 1") for n in r["notes"])
+        and any(n.startswith("w/o early exit") and n.endswith("run at depth K (no exit)") for n in r["notes"])
+    ),
     "threshold": lambda r: (
         {"tau_0.50", "tau_1.00", "full"} <= set(r["rows"])
         and r["rows"]["tau_1.00"]["success"]["mean_reasoning_steps"] == 6

@@ -22,7 +22,7 @@ from avavla.experiments.tables import (
     paper_col,
     pooled,
 )
-from avavla.experiments.variants import RECIPES, ROWS
+from avavla.experiments.variants import MAX_DEPTH, RECIPES, ROWS
 
 K_NOTE = (
     "depth K = the model's K_max (config.max_steps); 'gate' rows exit when g_omega(z) > the tau that "
@@ -120,6 +120,13 @@ def _per_task_plot(ctx, suite: str, cells: dict[str, list[dict]]) -> str | None:
     return _save(ctx, f"per_task_{suite}", draw)
 
 
+def _run_at(row) -> str:
+    """How a row runs its checkpoint, for the notes: at a fixed depth, or by the exit rule."""
+    if row.depth is None:
+        return ", run with the calibrated exit gate"
+    return ", run at depth K (no exit)" if row.depth == MAX_DEPTH else f", run at depth {row.depth}"
+
+
 def ablation(ctx) -> Result:
     """w/o latent reasoning, w/o RL denoising, w/o smoothness, w/o early exit, against the full model."""
     rows = [ROWS[k] for k in ("bc", "no_rl", "no_smooth", "no_exit", "full")]
@@ -158,7 +165,7 @@ def ablation(ctx) -> Result:
         "full minus this (paired, points)",
         "paper (LIBERO SR)",
     ]
-    notes = [f"{r.label}: {RECIPES[r.recipe].about}" + (" at depth K" if r.depth else "") for r in rows] + [K_NOTE]
+    notes = [f"{r.label}: {RECIPES[r.recipe].about}{_run_at(r)}" for r in rows] + [K_NOTE]
     return finish(figures, markdown(head, table), claims, notes, plots, "ablation")
 
 
