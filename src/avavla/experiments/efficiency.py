@@ -3,8 +3,9 @@
 
 Two latency measurements, each named where it is used: the `avavla bench latency` table (bench_batch1:
 one fake observation, the rows' calls interleaved so that machine noise hits them alike) for the latency
-table, and batch-1 calls on held-out dataset frames (measure.frame_latency_cell) wherever the exit gate's
-decisions matter (a threshold, a CoT budget matched to AVA-VLA's real steps).
+table, and batch-1 calls on held-out dataset frames (measure.frame_latency_cells, the compared rows' calls
+interleaved frame by frame) wherever the exit gate's decisions matter (a threshold, a CoT budget matched to
+AVA-VLA's real steps).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from avavla.data.features import PHASES
-from avavla.experiments.measure import bench_cell, frame_latency_cell, latent_trace
+from avavla.experiments.measure import bench_cell, frame_latency_cell, frame_latency_cells, latent_trace
 from avavla.experiments.paper import paper, vs
 from avavla.experiments.plots import depth_by_phase, success_bars, tradeoff
 from avavla.experiments.runner import Result
@@ -32,7 +33,10 @@ from avavla.experiments.tables import (
 )
 from avavla.experiments.variants import ROWS
 
-FRAMES_NOTE = "latency: batch 1, one held-out dataset frame per call, the row's exit rule deciding (frame_latency_cell)"
+FRAMES_NOTE = (
+    "latency: batch 1, one held-out dataset frame per call, the row's exit rule deciding; the rows' calls "
+    "interleaved frame by frame (frame_latency_cells), so that the machine's drift falls on every row alike"
+)
 
 
 def _mean_over_seeds(cells: list[dict], key: str) -> float:
@@ -142,7 +146,8 @@ def latency(ctx) -> Result:
 def _sweep(ctx, rows) -> tuple[dict, dict]:
     """Success (evaluation) and batch-1 latency (held-out frames) of each row, over seeds."""
     evals = evaluate_rows(ctx, rows)
-    frames = {r.key: [frame_latency_cell(ctx, r, s) for s in ctx.seeds] for r in rows}
+    per_seed = [frame_latency_cells(ctx, rows, s) for s in ctx.seeds]
+    frames = {r.key: [cells[r.key] for cells in per_seed] for r in rows}
     return evals, frames
 
 
@@ -268,12 +273,14 @@ def depth(ctx) -> Result:
         ),
     ]
     if reach is not None and later:
+        half = phases["max_depth"] / 2  # the paper's ">= 5" of its 10 iterations
         claims.append(
             value_claim(
-                "early exits while reaching, deeper reasoning in manipulation phases",
-                "<= 2 steps reaching, >= 5 manipulating",
+                f"early exits while reaching (<= 2 iterations), deep reasoning in manipulation phases (>= {half:g}, "
+                "half of K_max)",
+                "<= 2 steps reaching, >= 5 of 10 manipulating",
                 f"mean exit depth reach {reach:.2f}, grasp/move/place {np.mean(later):.2f}",
-                reach < float(np.mean(later)),
+                reach <= 2.0 and float(np.mean(later)) >= half,
             )
         )
     phase_table = markdown(
@@ -367,12 +374,8 @@ def matched_latency_cot(ctx) -> Result:
         "cot_full": [ctx.evaluate(cot, s, n_envs=1) for s in ctx.seeds],
         "full": [ctx.evaluate(full, s) for s in ctx.seeds],
     }
-    timing = {
-        "bc": [frame_latency_cell(ctx, bc, s) for s in ctx.seeds],
-        "cot_matched": [frame_latency_cell(ctx, matched[s], s) for s in ctx.seeds],
-        "cot_full": [frame_latency_cell(ctx, cot, s) for s in ctx.seeds],
-        "full": [frame_latency_cell(ctx, full, s) for s in ctx.seeds],
-    }
+    timed = [frame_latency_cells(ctx, [bc, matched[s], cot, full], s) for s in ctx.seeds]  # interleaved per seed
+    timing = {k: [t[k] for t in timed] for k in ("bc", "cot_matched", "cot_full", "full")}
     labels = {
         "bc": ("BC (depth 1)", "no reasoning"),
         "cot_matched": (matched[ctx.seeds[0]].label, "autoregressive text"),

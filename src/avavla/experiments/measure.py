@@ -4,7 +4,8 @@
   holds its eval_info.json (lerobot's schema), which `avavla compare` and pairing read.
 - `bench_cell`: `avavla bench latency`'s batch-1 table (bench_batch1) on the full model and the CoT baseline.
 - `frame_latency_cell`: batch-1 latency of a row on held-out dataset frames, so that the exit gate
-  decides on real observations (the bench feeds one fake observation).
+  decides on real observations (the bench feeds one fake observation); `frame_latency_cells`: the same
+  for rows that a table compares, their calls interleaved frame by frame.
 - `latent_trace`: z_0..z_K of every frame of a split with its labels (probes, distances, exit depths).
 """
 
@@ -130,35 +131,79 @@ def frame_latency_cell(ctx, row: Row, seed: int) -> dict:
     }
 
     def compute(folder: Path) -> dict:
-        import torch
-
-        from avavla.utils.threads import torch_threads
-
         policy = ctx.load(row, seed)
         batches = list(frame_loader(ctx, ckpt, "val", policy.config, batch_size=1, limit=ctx.scale.latency_calls))
-        times, steps = [], []
-        with torch_threads(1):
-            for i, batch in enumerate(batches[: ctx.scale.latency_warmup] + batches):
+        return _timed_calls({row.key: policy}, {row.key: batches}, ctx.scale.latency_warmup)[row.key]
+
+    return ctx.cell("frame_latency", key, compute)
+
+
+def frame_latency_cells(ctx, rows: list[Row], seed: int) -> dict[str, dict]:
+    """frame_latency_cell's figures for every row at once, on the same held-out frames with the rows' calls
+    interleaved frame by frame (in an order that rotates), so that drift in the machine's speed falls on every
+    row alike, as `avavla bench latency` does; rows timed one after another read that drift as differences."""
+    ckpts = {r.key: ctx.checkpoint(r.recipe, seed) for r in rows}
+    key = {
+        "rows": {r.key: {"checkpoint": ckpts[r.key].key, "row": r.settings()} for r in rows},
+        "frames": ctx.scale.latency_calls,
+        "warmup": ctx.scale.latency_warmup,
+        "interleaved": 1,
+    }
+
+    def compute(folder: Path) -> dict:
+        policies = {r.key: ctx.load(r, seed) for r in rows}
+        loaded: dict[tuple, list] = {}
+        batches = {}
+        for r in rows:
+            cfg = policies[r.key].config
+            source = (str(ckpts[r.key].run), tuple(cfg.cameras), cfg.image_size)
+            if source not in loaded:
+                loaded[source] = list(
+                    frame_loader(ctx, ckpts[r.key], "val", cfg, batch_size=1, limit=ctx.scale.latency_calls)
+                )
+            batches[r.key] = loaded[source]
+        return {"rows": _timed_calls(policies, batches, ctx.scale.latency_warmup)}
+
+    return ctx.cell("frame_latency_interleaved", key, compute)["rows"]
+
+
+def _timed_calls(policies: dict, batches: dict[str, list], warmup: int) -> dict[str, dict]:
+    """Batch-1 predict_action_chunk calls of every policy on its frames, frame by frame with the policies in a
+    rotating order, one torch thread; warmup calls (the first frames again) are not timed."""
+    import torch
+
+    from avavla.utils.threads import torch_threads
+
+    names = list(policies)
+    n = min(len(b) for b in batches.values())
+    times: dict[str, list] = {k: [] for k in names}
+    steps: dict[str, list] = {k: [] for k in names}
+    with torch_threads(1):
+        for i in range(min(warmup, n) + n):
+            frame = i - min(warmup, n) if i >= min(warmup, n) else i
+            for name in names[i % len(names) :] + names[: i % len(names)]:
+                policy = policies[name]
                 policy.reset()
                 t0 = time.perf_counter()
-                policy.predict_action_chunk(batch)
+                policy.predict_action_chunk(batches[name][frame])
                 if policy.device.type == "cuda":
                     torch.cuda.synchronize()
-                if i >= min(ctx.scale.latency_warmup, len(batches)):
-                    times.append(1e3 * (time.perf_counter() - t0))
-                    steps.append(int(policy.last_info["reasoning_steps"][0]))
-        t = np.asarray(times)
+                if i >= min(warmup, n):
+                    times[name].append(1e3 * (time.perf_counter() - t0))
+                    steps[name].append(int(policy.last_info["reasoning_steps"][0]))
+    out = {}
+    for name in names:
+        t = np.asarray(times[name])
         p50, p90 = np.percentile(t, [50, 90])
-        return {
+        out[name] = {
             "mean_ms": float(t.mean()),
             "p50_ms": float(p50),
             "p90_ms": float(p90),
             "hz": float(1e3 / t.mean()),
-            "mean_steps": float(np.mean(steps)),
-            "n_frames": len(times),
+            "mean_steps": float(np.mean(steps[name])),
+            "n_frames": len(t),
         }
-
-    return ctx.cell("frame_latency", key, compute)
+    return out
 
 
 # ---------------------------------------------------------------------------- latent traces
