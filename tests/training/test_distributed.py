@@ -10,30 +10,18 @@ import torch
 from avavla.data import make_synthetic_dataset
 
 
+def torchrun(script: Path, port: int, *args, timeout: int = 600) -> None:
+    """Run `script` on 2 CPU processes (gloo) under torchrun, one torch thread each; fail with its stderr."""
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", str(port)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    res = subprocess.run([*cmd, str(script), *map(str, args)], capture_output=True, text=True, timeout=timeout, env=env)
+    assert res.returncode == 0, res.stderr[-3000:]
+
+
 def test_two_process_ddp_keeps_ranks_identical(tmp_path):
     data = make_synthetic_dataset(tmp_path / "ds", episodes_per_task=2, image_size=32)
     out = tmp_path / "run"
-    worker = Path(__file__).with_name("ddp_worker.py")
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--nproc-per-node",
-            "2",
-            "--master-port",
-            "29517",
-            str(worker),
-            str(data),
-            str(out),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env=env,
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
+    torchrun(Path(__file__).with_name("ddp_worker.py"), 29517, data, out)
     ranks = [torch.load(out / f"rank{r}_from_disk.pt") for r in (0, 1)]
     assert ranks[0]["world"] == ranks[1]["world"] == 2
     assert ranks[0]["params"].keys() == ranks[1]["params"].keys()
@@ -45,26 +33,7 @@ def test_ddp_training_step_identical_across_ranks(tmp_path):
     data = make_synthetic_dataset(tmp_path / "ds", episodes_per_task=2, image_size=32)
     script = tmp_path / "step_worker.py"
     script.write_text(STEP_WORKER)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "torch.distributed.run",
-            "--nproc-per-node",
-            "2",
-            "--master-port",
-            "29518",
-            str(script),
-            str(data),
-            str(tmp_path),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        env=env,
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
+    torchrun(script, 29518, data, tmp_path)
     p0, p1 = (torch.load(tmp_path / f"params{r}.pt") for r in (0, 1))
     init = torch.load(tmp_path / "init0.pt")
     assert all(torch.equal(p0[k], p1[k]) for k in p0), "ranks diverged"
@@ -78,11 +47,8 @@ def test_ddp_ppo_target_kl_stops_every_rank_at_the_same_minibatch(tmp_path):
     while another steps would hang DDP) and the weights must stay identical."""
     script = tmp_path / "ppo_worker.py"
     script.write_text(PPO_WORKER)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29519"]
     # without the all-reduce of the KL the ranks part ways and DDP hangs: the timeout fails the test
-    res = subprocess.run([*cmd, str(script), str(tmp_path)], capture_output=True, text=True, timeout=180, env=env)
-    assert res.returncode == 0, res.stderr[-3000:]
+    torchrun(script, 29519, tmp_path, timeout=180)
     (p0, m0), (p1, m1) = (torch.load(tmp_path / f"ppo{r}.pt") for r in (0, 1))
     assert m0["charts/update_stopped_early"] == m1["charts/update_stopped_early"] == 1.0
     assert m0["charts/update_steps"] == m1["charts/update_steps"] >= 1
@@ -94,10 +60,7 @@ def test_ddp_self_imitation_steps_alike_on_every_rank(tmp_path):
     hang DDP's all-reduce); once both hold successes both take every step and their weights stay identical."""
     script = tmp_path / "sil_worker.py"
     script.write_text(SIL_WORKER)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-port", "29520"]
-    res = subprocess.run([*cmd, str(script), str(tmp_path)], capture_output=True, text=True, timeout=180, env=env)
-    assert res.returncode == 0, res.stderr[-3000:]
+    torchrun(script, 29520, tmp_path, timeout=180)
     (p0, m0), (p1, m1) = (torch.load(tmp_path / f"sil{r}.pt") for r in (0, 1))
     init = torch.load(tmp_path / "sil_init.pt")
     (one_empty0, both0), (one_empty1, both1) = m0, m1
