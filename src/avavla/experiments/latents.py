@@ -274,7 +274,8 @@ def transition_ratio(per_frame: np.ndarray, phase: np.ndarray, episode: np.ndarr
 def _distance_cell(ctx, recipe: str, seed: int) -> dict:
     def compute(folder):
         t = latent_trace(ctx, recipe, seed, "val")
-        per_frame = np.sum(np.diff(t["z"], axis=1) ** 2, axis=-1).mean(1)  # (N,) mean over iterations
+        steps = np.sum(np.diff(t["z"], axis=1) ** 2, axis=-1)  # (N, K) ||z_(k+1) - z_k||^2
+        per_frame = steps.mean(1)  # (N,) mean over iterations
         ratio, _ = transition_ratio(per_frame, t["label.phase"], t["episode_index"])
         eps, counts = np.unique(t["episode_index"], return_counts=True)
         ep = eps[np.argmax(counts)]  # the longest held-out episode, for the plot
@@ -283,7 +284,7 @@ def _distance_cell(ctx, recipe: str, seed: int) -> dict:
         frame = t["frame_index"][rows]
         return {
             **distance_stats(t["z"]),
-            "frame_distance": np.sum(np.diff(t["z"], axis=1) ** 2, axis=-1).tolist(),  # (N, K): paired intervals
+            "frame_distance": steps.tolist(),  # for paired intervals
             "frame_episode": t["episode_index"].tolist(),
             "transition_ratio": ratio,
             "episode": {

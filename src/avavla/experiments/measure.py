@@ -122,20 +122,7 @@ def bench_cell(ctx, seed: int) -> dict:
 
 def frame_latency_cell(ctx, row: Row, seed: int) -> dict:
     """Mean / P90 latency (ms) and Hz of `row` at batch 1 over held-out frames, with its reasoning steps."""
-    ckpt = ctx.checkpoint(row.recipe, seed)
-    key = {
-        "checkpoint": ckpt.key,
-        "row": row.settings(),
-        "frames": ctx.scale.latency_calls,
-        "warmup": ctx.scale.latency_warmup,
-    }
-
-    def compute(folder: Path) -> dict:
-        policy = ctx.load(row, seed)
-        batches = list(frame_loader(ctx, ckpt, "val", policy.config, batch_size=1, limit=ctx.scale.latency_calls))
-        return _timed_calls({row.key: policy}, {row.key: batches}, ctx.scale.latency_warmup)[row.key]
-
-    return ctx.cell("frame_latency", key, compute)
+    return frame_latency_cells(ctx, [row], seed)[row.key]
 
 
 def frame_latency_cells(ctx, rows: list[Row], seed: int) -> dict[str, dict]:
