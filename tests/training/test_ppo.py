@@ -4,6 +4,7 @@ smoke run on Meta-World reach-v3 that checkpoints, is killed and resumes."""
 import dataclasses
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -186,6 +187,27 @@ def test_mean_reasoning_trains_through_the_action_decision_alone():
     assert stats["approx_kl"] > 0
     with pytest.raises(ValueError, match="no stochastic decision"):
         PPOConfig(rollout_reasoning="mean")
+
+
+def test_norm_adv_false_keeps_advantages_in_return_units():
+    # at the rollout's own weights every ratio is 1, so the clipped loss is -mean(advantage): 0 once
+    # standardised, the raw mean (and 10x it for 10x the advantages) when norm_adv is off
+    policy = tiny_policy()
+    cfg = PPOConfig(reasoning_steps=2, rollout_actions="sample", rollout_reasoning="mean")
+    rollout, _ = bandit_rollout(policy, policy_obs(policy.config, 4), cfg)
+    adv, ret = rollout.advantages(cfg.gamma, cfg.gae_lambda)
+    adv = adv + 0.3  # a nonzero mean whatever the bandit gave
+    idx = torch.arange(4)
+    raw = dataclasses.replace(cfg, norm_adv=False)
+    with torch.no_grad():
+        normed = PPOLoss(policy, cfg)(rollout.minibatch(idx, adv, ret))[1]["policy_loss"]
+        kept = PPOLoss(policy, raw)(rollout.minibatch(idx, adv, ret))[1]["policy_loss"]
+        scaled = PPOLoss(policy, raw)(rollout.minibatch(idx, 10 * adv, ret))[1]["policy_loss"]
+    assert abs(float(normed)) < 1e-5
+    assert (
+        float(kept) == pytest.approx(-float(adv.flatten(0, 1)[idx][:, -1:].mean()), abs=1e-5) and abs(float(kept)) > 0.1
+    )
+    assert float(scaled) == pytest.approx(10 * float(kept), rel=1e-4)
 
 
 def test_a_minibatch_of_one_control_step_has_a_finite_loss():
@@ -403,9 +425,35 @@ def test_discounted_group_returns_rank_faster_successes_higher():
         PPOConfig(group_gamma=0.0)
 
 
+def test_failure_credit_ranks_near_misses_above_wide_misses_and_below_any_success():
+    from avavla.training.ppo_rollout import episode_returns, failure_credit, rloo_advantages
+
+    # one group of 4: a success at its 11th env step, a near miss (best shaped 9.8), a wide miss (3.0), and a
+    # failure whose best shaped reward is above the cap (clipped to 1)
+    rewards = torch.tensor([[0.0, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]])
+    n_execs = torch.tensor([[8, 8, 8, 8], [3, 8, 8, 8]])
+    success = np.array([True, False, False, False])
+    returns = episode_returns(rewards, n_execs, 0.99)
+    credited = failure_credit(returns, success, np.array([10.0, 9.8, 3.0, 12.0]), 0.5)
+    assert credited.tolist() == pytest.approx([0.99**10, 0.49, 0.15, 0.5])
+    adv, informative = rloo_advantages(credited, 4)
+    assert informative.all() and adv[0] > adv[3] > adv[1] > adv[2]
+    # an all-failure group is informative now; with success-only returns it was dropped
+    fails = failure_credit(np.zeros(4), np.zeros(4, bool), np.array([9.0, 5.0, 5.0, 5.0]), 0.5)
+    assert rloo_advantages(fails, 4)[1].all() and not rloo_advantages(np.zeros(4), 4)[1].any()
+    grouped = dict(advantage="grouped", n_envs=4, group_size=4)
+    PPOConfig(**grouped, failure_credit=0.5)
+    with pytest.raises(ValueError, match="any success outranks any failure"):  # 0.995^499 = 0.08 < 0.5
+        PPOConfig(**grouped, failure_credit=0.5, group_gamma=0.995)
+    with pytest.raises(ValueError, match="advantage='grouped'"):
+        PPOConfig(failure_credit=0.5)
+    with pytest.raises(ValueError, match="set one of them"):
+        PPOConfig(**grouped, failure_credit=0.5, shaped_reward=True)
+
+
 @pytest.mark.sim
 def test_grouped_rollouts_share_a_seed_and_train_on_informative_episodes(tmp_path):
-    from avavla.training.ppo_rollout import EnvRunner
+    from avavla.training.ppo_rollout import EnvRunner, failure_credit, rloo_advantages
 
     train = TrainConfig.preset_config("tiny")
     cfg = dataclasses.replace(train.ppo, advantage="grouped", group_size=2, n_envs=4, max_episode_steps=12)
@@ -416,9 +464,16 @@ def test_grouped_rollouts_share_a_seed_and_train_on_informative_episodes(tmp_pat
         seeds = runner._group_seeds()
         assert seeds[0] == seeds[1] != seeds[2] == seeds[3]
         rollout, episodes, env_steps = runner.collect_groups(policy.eval())
+        runner.cfg = dataclasses.replace(cfg, failure_credit=0.5)  # the same failures, ranked by how close they came
+        credited = runner.collect_groups(policy.eval())[0]
+        best = runner.ep_best.copy()
     finally:
         runner.close()
+    assert not credited.success.any() and credited.valid.any()
+    expected = rloo_advantages(failure_credit(np.zeros(4), np.zeros(4, bool), best, 0.5), 2)[0]
+    torch.testing.assert_close(credited.fixed_advantages[0], torch.from_numpy(expected).float())
     assert len(episodes) == 4 and env_steps == sum(e["length"] for e in episodes)
+    assert all(0.0 <= e["best_shaped_reward"] <= 10.0 for e in episodes)  # Meta-World v3's shaped range
     assert sorted(e["task"] for e in episodes) == ["push-v3", "push-v3", "reach-v3", "reach-v3"]
     assert rollout.valid.shape == rollout.dones.shape and rollout.dones.sum() == 4  # each episode ends once
     assert rollout.success.shape == (4,) and sorted(rollout.success.tolist()) == sorted(e["success"] for e in episodes)
@@ -446,6 +501,12 @@ def test_episode_metrics_give_each_tasks_success_rate():
     one = episode_metrics([{"task": "reach-v3", "success": True, "return": 1.0, "length": 3}])
     assert not any(k.startswith("charts/success_rate/") for k in one)  # one task: the overall rate says it
     assert episode_metrics([]) == {"charts/episodes": 0}
+    assert "charts/failure_best_shaped_reward" not in m  # no failure carried a shaped reward
+    near = [
+        {"task": "reach-v3", "success": s, "return": 0.0, "length": 9, "best_shaped_reward": b}
+        for s, b in ((False, 9.0), (False, 8.0), (True, 10.0))
+    ]
+    assert episode_metrics(near)["charts/failure_best_shaped_reward"] == 8.5  # the failures' mean only
 
 
 def test_action_log_std_sets_the_rollout_noise_of_a_fresh_stage_only():

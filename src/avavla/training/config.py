@@ -123,6 +123,10 @@ class PPOConfig:
     # first minibatch whose approx KL to the rollout policy (the k3 estimator, averaged over ranks) exceeds
     # it, without taking that minibatch's step; None runs every epoch
     target_kl: float | None = None
+    # standardise advantages per minibatch (CleanRL's --norm-adv). False keeps them in return units, as Dr.
+    # GRPO does for group advantages: a group whose returns differ by little then trains by little, where
+    # standardising scales a minibatch of near-equal returns up to the size of a success against a failure
+    norm_adv: bool = True
     grad_clip: float = 1.0  # global grad-norm clip
     value_coef: float = 0.5  # weight of the critic's value loss
     critic_warmup_iterations: int = 2  # first iterations update the critic only (it starts fresh)
@@ -134,6 +138,10 @@ class PPOConfig:
     # group that all succeeds is dropped; < 1: a success after L steps scores group_gamma^(L-1), so faster
     # successes beat slower ones and such groups train too
     group_gamma: float = 1.0
+    # "grouped": a failed episode returns failure_credit x its best shaped reward / SHAPED_REWARD_MAX (10 in
+    # Meta-World v3) instead of 0, so a near miss outranks a wide one and all-failure groups train too; it
+    # must stay below the slowest success's return (success_reward x group_gamma^(max_episode_steps - 1))
+    failure_credit: float = 0.0
     lambda_within_step: float = 1.0  # GAE lambda between reasoning iterations of one control step
     bootstrap_truncated: bool = True  # an episode cut by max_episode_steps bootstraps from V(last frame)
     shaped_reward: bool = False  # add the simulator's shaped reward (scaled) to the success reward
@@ -171,6 +179,19 @@ class PPOConfig:
             )
         if not 0 < self.group_gamma <= 1:
             raise ValueError(f"ppo.group_gamma={self.group_gamma}: expected a discount in (0, 1]")
+        slowest = self.success_reward * self.group_gamma ** (self.max_episode_steps - 1)
+        if self.failure_credit and (self.advantage != "grouped" or not 0.0 < self.failure_credit < slowest):
+            raise ValueError(
+                f"ppo.failure_credit={self.failure_credit}: expected advantage='grouped' (got "
+                f"{self.advantage!r}) and 0 < credit < {slowest:.3g}, the return of a success at the last of "
+                f"max_episode_steps={self.max_episode_steps} (success_reward x group_gamma^(steps - 1)), so "
+                f"that any success outranks any failure"
+            )
+        if self.failure_credit and self.shaped_reward:
+            raise ValueError(
+                "ppo.failure_credit scores failures by their best shaped reward; ppo.shaped_reward adds the shaped "
+                "reward to every step's return as well: set one of them"
+            )
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ppo.ema_decay={self.ema_decay}: expected 0 (off) <= decay < 1")
         if self.self_imitation_steps < 0 or self.self_imitation_capacity < 1:

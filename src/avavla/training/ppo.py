@@ -57,7 +57,8 @@ def ppo_terms(new: Decisions, mb: dict, cfg: PPOConfig, critic_only: bool = Fals
     adv = mb["advantages"][:, decisions]
     # normalised per minibatch, as in CleanRL; one decision alone (a minibatch of one control step when the
     # chunk is the only decision) has no std: its centred advantage is 0 either way, never NaN
-    adv = (adv - adv.mean()) / ((adv.std() if adv.numel() > 1 else 0.0) + 1e-8)
+    if cfg.norm_adv:
+        adv = (adv - adv.mean()) / ((adv.std() if adv.numel() > 1 else 0.0) + 1e-8)
     policy_loss = torch.max(-adv * ratio, -adv * ratio.clamp(1 - cfg.clip, 1 + cfg.clip)).mean()
     entropy = new.reasoning_entropy.float().mean()
     smoothness = new.smoothness.float().mean()
@@ -249,6 +250,9 @@ def episode_metrics(episodes: list[dict]) -> dict:
         out["charts/success_rate"] = float(np.mean([e["success"] for e in episodes]))
         out["charts/episode_return"] = float(np.mean([e["return"] for e in episodes]))
         out["charts/episode_length"] = float(np.mean([e["length"] for e in episodes]))
+    misses = [e["best_shaped_reward"] for e in episodes if not e["success"] and "best_shaped_reward" in e]
+    if misses:  # how close the failures came: the env's best shaped reward (10 = inside the success region)
+        out["charts/failure_best_shaped_reward"] = float(np.mean(misses))
     by_task = defaultdict(list)
     for e in episodes:  # EnvRunner.execute names every finished episode's task
         by_task[e["task"]].append(e["success"])

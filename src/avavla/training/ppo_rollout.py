@@ -296,6 +296,17 @@ def episode_returns(rewards: torch.Tensor, n_execs: torch.Tensor, gamma: float) 
     return (rewards.double() * discount).sum(0).numpy()
 
 
+SHAPED_REWARD_MAX = 10.0  # Meta-World v3's shaped rewards lie in [0, 10]; 10 inside the success region
+
+
+def failure_credit(returns: np.ndarray, success: np.ndarray, best_shaped: np.ndarray, credit: float) -> np.ndarray:
+    """(N,) episode returns with each failed episode's replaced by credit x its best shaped reward /
+    SHAPED_REWARD_MAX: a near miss (reach 1 cm outside its radius scores ~9.8) outranks a wide one, where
+    a success-only return scores every failure 0. Successes keep their return."""
+    progress = np.clip(np.asarray(best_shaped, np.float64) / SHAPED_REWARD_MAX, 0.0, 1.0)
+    return np.where(np.asarray(success, bool), returns, credit * progress)
+
+
 def rloo_advantages(returns: np.ndarray, group_size: int) -> tuple[np.ndarray, np.ndarray]:
     """(N,) episode returns in consecutive groups -> (advantage, informative) per episode:
     R_i minus the mean of the other episodes of its group (RLOO, Kool et al. 2019); a group whose
@@ -343,6 +354,7 @@ class EnvRunner:
         self.prev_action = torch.zeros(self.N, self.pcfg.action_dim)
         self.prev_latent = torch.zeros(self.N, self.pcfg.latent_dim)
         self.ep_return, self.ep_length = np.zeros(self.N), np.zeros(self.N, int)
+        self.ep_best = np.full(self.N, -np.inf)  # the best shaped env reward of each env's episode so far
 
     def _seeds(self, n: int) -> list[int]:
         seeds = [(self.seed + self.rank + self.world * (self.count + i)) % EVAL_SEED_OFFSET for i in range(n)]
@@ -374,6 +386,7 @@ class EnvRunner:
             live = ~ended
             won = np.asarray(info["episode_success"], bool) & live
             reward += np.where(live, task_reward(np.asarray(r), won, self.cfg), 0.0)
+            self.ep_best = np.where(live, np.maximum(self.ep_best, np.asarray(r, np.float64)), self.ep_best)
             n_exec += live
             success |= won
             ended |= np.asarray(info["episode_end"], bool)
@@ -385,6 +398,7 @@ class EnvRunner:
                 "return": float(self.ep_return[i]),
                 "success": bool(success[i]),
                 "length": int(self.ep_length[i]),
+                "best_shaped_reward": float(self.ep_best[i]),
                 "task": self.env_tasks[i],
             }
             for i in np.flatnonzero(ended)
@@ -401,7 +415,7 @@ class EnvRunner:
                 seed=[next(seeds) if e else None for e in ended], options={"reset_mask": ended.copy()}
             )
             self.prev_action[ended], self.prev_latent[ended] = 0.0, 0.0
-            self.ep_return[ended], self.ep_length[ended] = 0.0, 0
+            self.ep_return[ended], self.ep_length[ended], self.ep_best[ended] = 0.0, 0, -np.inf
 
     def collect(self, policy: AVAPolicy) -> tuple[Rollout, list[dict], int]:
         """cfg.rollout_steps control steps with sampled u and actions: (rollout, finished episodes, env steps)."""
@@ -430,9 +444,9 @@ class EnvRunner:
         cfg, E = self.cfg, self.pcfg.n_action_steps
         self.obs, _ = self.venv.reset(seed=self._group_seeds())
         self.prev_action.zero_(), self.prev_latent.zero_()
-        self.ep_return[:], self.ep_length[:] = 0.0, 0
+        self.ep_return[:], self.ep_length[:], self.ep_best[:] = 0.0, 0, -np.inf
         obs, decisions, rewards, dones, n_execs, alive, episodes = [], [], [], [], [], [], []
-        live, success = np.ones(self.N, bool), np.zeros(self.N, bool)
+        live, success, best = np.ones(self.N, bool), np.zeros(self.N, bool), np.zeros(self.N)
         for _ in range(-(-cfg.max_episode_steps // E)):
             obs.append(self.policy_obs())
             dec = sample_step(policy, obs[-1], cfg.reasoning_steps, cfg.rollout_actions, cfg.rollout_reasoning)
@@ -446,12 +460,14 @@ class EnvRunner:
             for e, i in zip(finished, np.flatnonzero(ended)):
                 if live[i]:
                     episodes.append(e)
-                    success[i] = e["success"]
+                    success[i], best[i] = e["success"], e["best_shaped_reward"]
             live &= ~ended
             if not live.any():
                 break
         self.prev_action.zero_(), self.prev_latent.zero_()
         returns = episode_returns(torch.stack(rewards), torch.stack(n_execs), cfg.group_gamma)  # (N,)
+        if cfg.failure_credit:
+            returns = failure_credit(returns, success, best, cfg.failure_credit)
         adv, informative = rloo_advantages(returns, self.G)
         valid = torch.stack(alive).float() * torch.from_numpy(informative).float()  # (T, N)
         rollout = Rollout.stack(obs, decisions, rewards, dones, n_execs, self.tasks, torch.zeros(self.N), cfg)
