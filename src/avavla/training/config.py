@@ -140,7 +140,9 @@ class PPOConfig:
     group_gamma: float = 1.0
     # "grouped": a failed episode returns failure_credit x its best shaped reward / SHAPED_REWARD_MAX (10 in
     # Meta-World v3) instead of 0, so a near miss outranks a wide one and all-failure groups train too; it
-    # must stay below the slowest success's return (success_reward x group_gamma^(max_episode_steps - 1))
+    # must stay below the slowest success's return (success_reward x group_gamma^(max_episode_steps - 1)).
+    # Pair it with norm_adv=False: standardised, the near-equal credits of an all-failed group whose
+    # failures barely move the shaped reward train at full size (docs/results.md: -36 points on MT10 tasks)
     failure_credit: float = 0.0
     lambda_within_step: float = 1.0  # GAE lambda between reasoning iterations of one control step
     bootstrap_truncated: bool = True  # an episode cut by max_episode_steps bootstraps from V(last frame)
