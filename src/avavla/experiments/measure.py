@@ -165,9 +165,10 @@ def _timed_calls(policies: dict, batches: dict[str, list], warmup: int) -> dict[
     n = min(len(b) for b in batches.values())
     times: dict[str, list] = {k: [] for k in names}
     steps: dict[str, list] = {k: [] for k in names}
+    warmup = min(warmup, n)  # the first frames again, untimed
     with torch_threads(1):
-        for i in range(min(warmup, n) + n):
-            frame = i - min(warmup, n) if i >= min(warmup, n) else i
+        for i in range(warmup + n):
+            frame = i - warmup if i >= warmup else i
             for name in names[i % len(names) :] + names[: i % len(names)]:
                 policy = policies[name]
                 policy.reset()
@@ -175,7 +176,7 @@ def _timed_calls(policies: dict, batches: dict[str, list], warmup: int) -> dict[
                 policy.predict_action_chunk(batches[name][frame])
                 if policy.device.type == "cuda":
                     torch.cuda.synchronize()
-                if i >= min(warmup, n):
+                if i >= warmup:
                     times[name].append(1e3 * (time.perf_counter() - t0))
                     steps[name].append(int(policy.last_info["reasoning_steps"][0]))
     out = {}
