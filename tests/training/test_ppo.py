@@ -451,6 +451,69 @@ def test_failure_credit_ranks_near_misses_above_wide_misses_and_below_any_succes
         PPOConfig(**grouped, failure_credit=0.5, shaped_reward=True)
 
 
+def test_potential_shaping_telescopes_and_never_pays_hovering_over_success():
+    from avavla.training.ppo_rollout import potential_shaping
+
+    gamma = 0.99
+    phi = np.array([0.2, 0.5, 0.9, 0.95])  # Phi(s_0..s_3) of one episode, chunks of 4, 4, 2 env steps
+    n_exec, elapsed = np.array([4, 4, 2]), np.array([0, 4, 8])  # env steps before each control step
+
+    def discounted_sum(success_at_end: bool) -> float:
+        success = np.array([False, False, success_at_end])
+        f = np.concatenate(
+            [
+                potential_shaping(phi[t : t + 1], phi[t + 1 : t + 2], n_exec[t : t + 1], success[t : t + 1], gamma)
+                for t in range(3)
+            ]
+        )
+        return float((gamma**elapsed * f).sum())
+
+    # the shaping adds what the end state is worth minus what the start was: -Phi(s_0) for a success (its end is
+    # absorbing, Phi = 0), so success-only returns keep their order, and gamma^L Phi(s_L) - Phi(s_0) otherwise
+    assert discounted_sum(True) == pytest.approx(-0.2, abs=1e-6)
+    assert discounted_sum(False) == pytest.approx(gamma**10 * 0.95 - 0.2, abs=1e-6)
+    # each step towards the goal is credited at once
+    assert potential_shaping(np.array([0.2]), np.array([0.5]), np.array([4]), np.array([False]), gamma)[0] > 0
+    # hovering next to the goal earns (gamma^n - 1) Phi < 0 a step: never more than succeeding
+    hover = potential_shaping(np.array([0.98]), np.array([0.98]), np.array([4]), np.array([False]), gamma)[0]
+    assert hover == pytest.approx((gamma**4 - 1) * 0.98, rel=1e-5) and hover < 0
+    PPOConfig(potential_shaping=True)
+    with pytest.raises(ValueError, match="advantage='gae'"):
+        PPOConfig(potential_shaping=True, advantage="grouped", n_envs=4, group_size=4)
+    with pytest.raises(ValueError, match="hovering"):
+        PPOConfig(potential_shaping=True, shaped_reward=True)
+
+
+@pytest.mark.sim
+def test_potential_shaping_adds_phi_differences_to_the_task_reward_of_real_envs():
+    from avavla.training.ppo_rollout import SHAPED_REWARD_MAX, EnvRunner, potential_shaping
+
+    train = TrainConfig.preset_config("tiny")
+    cfg = dataclasses.replace(train.ppo, n_envs=2, max_episode_steps=12, potential_shaping=True)
+    policy = AVAPolicy(train.model)
+    runner = EnvRunner(policy, ["reach-v3", "push-v3"], cfg, seed=0, async_=False)
+    rng = np.random.default_rng(0)
+    try:
+        assert np.isnan(runner.phi).all()  # nothing stepped yet
+        chunk = rng.uniform(-1, 1, (2, 3, 4))
+        reward, ended, n_exec, _ = runner.execute(chunk)  # the first chunk: Phi(s_0) is its first step's
+        assert not ended.any() and np.all((runner.phi >= 0) & (runner.phi <= 1))
+        for _ in range(3):  # 12 env steps: the last chunk ends both episodes by the step limit
+            before, ret_before = runner.phi.copy(), runner.ep_return.copy()
+            reward, ended, n_exec, finished = runner.execute(chunk)
+            sparse = runner.ep_return - ret_before  # the task reward: no success here, so 0
+            expected = sparse + potential_shaping(before, runner.phi, n_exec, np.zeros(2, bool), cfg.gamma)
+            np.testing.assert_allclose(reward, expected, rtol=1e-5, atol=1e-6)
+            assert np.all(sparse == 0.0) and np.any(reward != 0.0)
+        assert ended.all() and all(e["return"] == 0.0 for e in finished)  # logged returns leave the shaping out
+        best = np.array([e["best_shaped_reward"] for e in finished]) / SHAPED_REWARD_MAX
+        assert np.all(runner.phi <= best + 1e-9)  # Phi is the last step's shaped reward, at most the episode's best
+        runner.next_history(chunk, torch.zeros(2, train.model.latent_dim), ended, n_exec)
+        assert np.isnan(runner.phi).all()  # reset: Phi(s_0) unknown again
+    finally:
+        runner.close()
+
+
 @pytest.mark.sim
 def test_grouped_rollouts_share_a_seed_and_train_on_informative_episodes(tmp_path):
     from avavla.training.ppo_rollout import EnvRunner, failure_credit, rloo_advantages

@@ -148,6 +148,12 @@ class PPOConfig:
     bootstrap_truncated: bool = True  # an episode cut by max_episode_steps bootstraps from V(last frame)
     shaped_reward: bool = False  # add the simulator's shaped reward (scaled) to the success reward
     shaped_scale: float = 0.01  # scale of the shaped reward when shaped_reward is on
+    # "gae" only: add potential-based shaping F = gamma^n Phi(s') - Phi(s) with Phi = shaped reward /
+    # SHAPED_REWARD_MAX and Phi = 0 once an episode succeeds (Ng, Harada & Russell 1999). It telescopes, so
+    # every policy's return moves by -Phi(s_0) alone and the best policy is the success-only one, while each
+    # control step that moves towards the goal is credited at once. Unlike shaped_reward, it never pays a
+    # policy to hover near the goal instead of succeeding (hovering earns (gamma^n - 1) Phi <= 0 a step)
+    potential_shaping: bool = False
     success_reward: float = 1.0  # reward of the step that reaches success
     bc_coef: float = 0.0  # optional BC term on demonstrations against collapse
     # self-imitation (training/self_imitation.py, "grouped" only): after each PPO update, this many policy
@@ -188,6 +194,12 @@ class PPOConfig:
                 f"{self.advantage!r}) and 0 < credit < {slowest:.3g}, the return of a success at the last of "
                 f"max_episode_steps={self.max_episode_steps} (success_reward x group_gamma^(steps - 1)), so "
                 f"that any success outranks any failure"
+            )
+        if self.potential_shaping and (self.advantage != "gae" or self.shaped_reward):
+            raise ValueError(
+                f"ppo.potential_shaping adds gamma^n Phi(s') - Phi(s) to the critic's per-step rewards: it needs "
+                f"advantage='gae' (got {self.advantage!r}; in a group of one seed it shifts every return alike) and "
+                f"shaped_reward=False (got {self.shaped_reward}; the raw shaped reward pays hovering near the goal)"
             )
         if self.failure_credit and self.shaped_reward:
             raise ValueError(

@@ -307,6 +307,17 @@ def failure_credit(returns: np.ndarray, success: np.ndarray, best_shaped: np.nda
     return np.where(np.asarray(success, bool), returns, credit * progress)
 
 
+def potential_shaping(
+    phi_before: np.ndarray, phi_after: np.ndarray, n_exec: np.ndarray, success: np.ndarray, gamma: float
+) -> np.ndarray:
+    """(N,) F = gamma^n_exec Phi(s') - Phi(s) of one control step (Ng et al. 1999), with Phi(s') = 0 where the
+    step ended in success (the absorbing goal). Summed over an episode with the critic's per-env-step discount
+    it telescopes to gamma^L Phi(s_L) - Phi(s_0): a policy's return moves by what its start and end are worth,
+    so success-only returns still rank policies as before, but moving towards the goal pays at once."""
+    after = np.where(np.asarray(success, bool), 0.0, np.asarray(phi_after, np.float64))
+    return (gamma ** np.asarray(n_exec, np.float64) * after - np.asarray(phi_before, np.float64)).astype(np.float32)
+
+
 def rloo_advantages(returns: np.ndarray, group_size: int) -> tuple[np.ndarray, np.ndarray]:
     """(N,) episode returns in consecutive groups -> (advantage, informative) per episode:
     R_i minus the mean of the other episodes of its group (RLOO, Kool et al. 2019); a group whose
@@ -355,6 +366,9 @@ class EnvRunner:
         self.prev_latent = torch.zeros(self.N, self.pcfg.latent_dim)
         self.ep_return, self.ep_length = np.zeros(self.N), np.zeros(self.N, int)
         self.ep_best = np.full(self.N, -np.inf)  # the best shaped env reward of each env's episode so far
+        # Phi of each env's current state (potential_shaping): shaped reward / SHAPED_REWARD_MAX of the last step,
+        # NaN after a reset (the env gives no reward there; the first step's Phi stands in for Phi(s_0))
+        self.phi = np.full(self.N, np.nan)
 
     def _seeds(self, n: int) -> list[int]:
         seeds = [(self.seed + self.rank + self.world * (self.count + i)) % EVAL_SEED_OFFSET for i in range(n)]
@@ -381,17 +395,24 @@ class EnvRunner:
         self.truncated says which ended by the step limit rather than by success."""
         reward, ended, n_exec = np.zeros(self.N, np.float32), np.zeros(self.N, bool), np.zeros(self.N, int)
         success = np.zeros(self.N, bool)
+        first, last = np.zeros(self.N), np.zeros(self.N)  # Phi after the chunk's first and last live steps
         for j in range(chunk.shape[1]):
             self.obs, r, _, _, info = self.venv.step(np.clip(chunk[:, j], -1.0, 1.0))
             live = ~ended
+            phi = np.clip(np.asarray(r, np.float64) / SHAPED_REWARD_MAX, 0.0, 1.0)
+            first, last = (phi if j == 0 else first), np.where(live, phi, last)
             won = np.asarray(info["episode_success"], bool) & live
             reward += np.where(live, task_reward(np.asarray(r), won, self.cfg), 0.0)
             self.ep_best = np.where(live, np.maximum(self.ep_best, np.asarray(r, np.float64)), self.ep_best)
             n_exec += live
             success |= won
             ended |= np.asarray(info["episode_end"], bool)
-        self.ep_return += reward
+        self.ep_return += reward  # the task return: logged episode returns leave the shaping out
         self.ep_length += n_exec
+        if self.cfg.potential_shaping:
+            before = np.where(np.isnan(self.phi), first, self.phi)
+            reward = reward + potential_shaping(before, last, n_exec, success, self.cfg.gamma)
+        self.phi = last
         self.truncated = ended & ~success
         finished = [
             {
@@ -416,6 +437,7 @@ class EnvRunner:
             )
             self.prev_action[ended], self.prev_latent[ended] = 0.0, 0.0
             self.ep_return[ended], self.ep_length[ended], self.ep_best[ended] = 0.0, 0, -np.inf
+            self.phi[ended] = np.nan
 
     def collect(self, policy: AVAPolicy) -> tuple[Rollout, list[dict], int]:
         """cfg.rollout_steps control steps with sampled u and actions: (rollout, finished episodes, env steps)."""
@@ -444,7 +466,7 @@ class EnvRunner:
         cfg, E = self.cfg, self.pcfg.n_action_steps
         self.obs, _ = self.venv.reset(seed=self._group_seeds())
         self.prev_action.zero_(), self.prev_latent.zero_()
-        self.ep_return[:], self.ep_length[:], self.ep_best[:] = 0.0, 0, -np.inf
+        self.ep_return[:], self.ep_length[:], self.ep_best[:], self.phi[:] = 0.0, 0, -np.inf, np.nan
         obs, decisions, rewards, dones, n_execs, alive, episodes = [], [], [], [], [], [], []
         live, success, best = np.ones(self.N, bool), np.zeros(self.N, bool), np.zeros(self.N)
         for _ in range(-(-cfg.max_episode_steps // E)):
