@@ -495,10 +495,12 @@ def test_potential_shaping_adds_phi_differences_to_the_task_reward_of_real_envs(
     rng = np.random.default_rng(0)
     try:
         assert np.isnan(runner.phi).all()  # nothing stepped yet
+        runner.execute(rng.uniform(-1, 1, (2, 1, 4)))  # one env step: Phi is that step's shaped reward / 10
+        np.testing.assert_allclose(runner.phi, np.clip(runner.ep_best / SHAPED_REWARD_MAX, 0, 1))
         chunk = rng.uniform(-1, 1, (2, 3, 4))
-        reward, ended, n_exec, _ = runner.execute(chunk)  # the first chunk: Phi(s_0) is its first step's
+        reward, ended, n_exec, _ = runner.execute(chunk)
         assert not ended.any() and np.all((runner.phi >= 0) & (runner.phi <= 1))
-        for _ in range(3):  # 12 env steps: the last chunk ends both episodes by the step limit
+        for _ in range(3):  # 1 + 3 + 9 > 12 env steps: the last chunk ends both episodes by the step limit
             before, ret_before = runner.phi.copy(), runner.ep_return.copy()
             reward, ended, n_exec, finished = runner.execute(chunk)
             sparse = runner.ep_return - ret_before  # the task reward: no success here, so 0

@@ -149,10 +149,10 @@ class PPOConfig:
     shaped_reward: bool = False  # add the simulator's shaped reward (scaled) to the success reward
     shaped_scale: float = 0.01  # scale of the shaped reward when shaped_reward is on
     # "gae" only: add potential-based shaping F = gamma^n Phi(s') - Phi(s) with Phi = shaped reward /
-    # SHAPED_REWARD_MAX and Phi = 0 once an episode succeeds (Ng, Harada & Russell 1999). It telescopes, so
-    # every policy's return moves by -Phi(s_0) alone and the best policy is the success-only one, while each
-    # control step that moves towards the goal is credited at once. Unlike shaped_reward, it never pays a
-    # policy to hover near the goal instead of succeeding (hovering earns (gamma^n - 1) Phi <= 0 a step)
+    # SHAPED_REWARD_MAX and Phi = 0 once an episode succeeds (Ng, Harada & Russell 1999). Over an episode it
+    # telescopes to gamma^L Phi(s_L) - Phi(s_0) (-Phi(s_0) for a success), so the best policy is the success-only
+    # one, while each control step that moves towards the goal is credited at once. Unlike shaped_reward, it never
+    # pays a policy to hover near the goal instead of succeeding (hovering earns (gamma^n - 1) Phi <= 0 a step)
     potential_shaping: bool = False
     success_reward: float = 1.0  # reward of the step that reaches success
     bc_coef: float = 0.0  # optional BC term on demonstrations against collapse
