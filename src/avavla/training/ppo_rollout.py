@@ -299,12 +299,16 @@ def episode_returns(rewards: torch.Tensor, n_execs: torch.Tensor, gamma: float) 
 SHAPED_REWARD_MAX = 10.0  # Meta-World v3's shaped rewards lie in [0, 10]; 10 inside the success region
 
 
+def shaped_progress(shaped: np.ndarray) -> np.ndarray:
+    """Shaped env rewards -> progress in [0, 1] (float64): failure_credit's score and potential_shaping's Phi."""
+    return np.clip(np.asarray(shaped, np.float64) / SHAPED_REWARD_MAX, 0.0, 1.0)
+
+
 def failure_credit(returns: np.ndarray, success: np.ndarray, best_shaped: np.ndarray, credit: float) -> np.ndarray:
     """(N,) episode returns with each failed episode's replaced by credit x its best shaped reward /
     SHAPED_REWARD_MAX: a near miss (reach 1 cm outside its radius scores ~9.8) outranks a wide one, where
     a success-only return scores every failure 0. Successes keep their return."""
-    progress = np.clip(np.asarray(best_shaped, np.float64) / SHAPED_REWARD_MAX, 0.0, 1.0)
-    return np.where(np.asarray(success, bool), returns, credit * progress)
+    return np.where(np.asarray(success, bool), returns, credit * shaped_progress(best_shaped))
 
 
 def potential_shaping(
@@ -398,12 +402,12 @@ class EnvRunner:
         first, last = np.zeros(self.N), np.zeros(self.N)  # Phi after the chunk's first and last live steps
         for j in range(chunk.shape[1]):
             self.obs, r, _, _, info = self.venv.step(np.clip(chunk[:, j], -1.0, 1.0))
-            live = ~ended
-            phi = np.clip(np.asarray(r, np.float64) / SHAPED_REWARD_MAX, 0.0, 1.0)
+            r, live = np.asarray(r, np.float64), ~ended
+            phi = shaped_progress(r)
             first, last = (phi if j == 0 else first), np.where(live, phi, last)
             won = np.asarray(info["episode_success"], bool) & live
-            reward += np.where(live, task_reward(np.asarray(r), won, self.cfg), 0.0)
-            self.ep_best = np.where(live, np.maximum(self.ep_best, np.asarray(r, np.float64)), self.ep_best)
+            reward += np.where(live, task_reward(r, won, self.cfg), 0.0)
+            self.ep_best = np.where(live, np.maximum(self.ep_best, r), self.ep_best)
             n_exec += live
             success |= won
             ended |= np.asarray(info["episode_end"], bool)
