@@ -112,3 +112,33 @@ def test_by_group_refuses_tasks_outside_meta_world(tmp_path, capsys):
     a = write_eval(tmp_path / "a", {"libero_spatial/0": [1, 0]})
     assert cli_main([f"x={a}", "--by", "group"]) == 2
     assert "--by group needs Meta-World tasks" in capsys.readouterr().err
+
+
+def test_tasks_pairs_a_single_task_evaluation_with_that_task_inside_a_suite_one(tmp_path, capsys):
+    suite = write_eval(tmp_path / "suite", {"reach-v3": [1] * 10, "peg-insert-side-v3": [0] * 5 + [1] * 5})
+    alone = write_eval(tmp_path / "alone", {"peg-insert-side-v3": [1] * 10})
+    assert cli_main([f"warmup={suite}", f"ppo={alone}"]) == 2  # different episodes without --tasks
+    assert "different episodes" in capsys.readouterr().err
+    assert cli_main([f"warmup={suite}", f"ppo={alone}", "--tasks", "peg-insert-side-v3"]) == 0
+    out = capsys.readouterr().out
+    assert "| warmup | 10 | 50.0" in out and "| ppo | 10 | 100.0" in out and "+50.0" in out
+    assert "reach-v3" not in out.split("reproduce:")[0]
+
+
+def test_tasks_names_a_folder_without_those_tasks(tmp_path, capsys):
+    a = write_eval(tmp_path / "a", {"reach-v3": [1] * 4})
+    assert cli_main([f"bc={a}", "--tasks", "push-v3"]) == 2
+    err = capsys.readouterr().err
+    assert "no episodes of --tasks ['push-v3']" in err and "reach-v3" in err
+
+
+def test_tasks_drops_the_reasoning_of_a_folder_it_cuts_and_keeps_a_whole_one(tmp_path, capsys):
+    both = write_eval(tmp_path / "both", {"reach-v3": [1, 1], "push-v3": [0, 1]})
+    info = json.loads((tmp_path / "both" / "eval_info.json").read_text())
+    info["ava"] = {"mean_reasoning_steps": 2.0, "control_steps": 10, "latency_ms": {"p50": 3.0}}
+    (tmp_path / "both" / "eval_info.json").write_text(json.dumps(info))
+    assert cli_main([f"gate={both}", "--tasks", "reach-v3,push-v3"]) == 0
+    assert "| 2.00 iterations | 3.00 |" in capsys.readouterr().out  # nothing cut: the report stands
+    assert cli_main([f"gate={both}", "--tasks", "reach-v3"]) == 0
+    out = capsys.readouterr().out
+    assert "| gate | 2 | 100.0" in out and "2.00 iterations" not in out  # the report covered push too

@@ -13,6 +13,9 @@ per call inside the evaluation loop (one batch of the eval's envs, under whateve
 side-by-side latency comes from `avavla bench latency`). A tau sweep is one row per `--tau`.
 `--by group` gives one column per Meta-World difficulty group instead of one per task, and the
 unweighted mean over groups that published MT50 tables report (easy / medium / hard / very hard, mean).
+`--tasks` keeps only the named tasks' episodes of every folder, so a single-task evaluation pairs with
+the same task inside a suite evaluation; a folder that loses tasks shows "-" for reasoning and latency,
+which its eval_info.json reports over all its tasks.
 """
 
 from __future__ import annotations
@@ -63,6 +66,15 @@ def load_run(folder: str | Path) -> Run:
     if not episodes:
         raise ValueError(f"{path}: holds no episodes")
     return Run(path, episodes, reasoning_report(info))
+
+
+def only_tasks(run: Run, tasks: set[str]) -> Run:
+    """run restricted to the episodes of `tasks`; its reasoning report is dropped when that removes any."""
+    kept = {key: ok for key, ok in run.episodes.items() if key[0] in tasks}
+    if not kept:
+        held = sorted({t for t, _ in run.episodes})
+        raise ValueError(f"{run.path} holds no episodes of --tasks {sorted(tasks)} (it holds {held})")
+    return Run(run.path, kept, run.reasoning if len(kept) == len(run.episodes) else None)
 
 
 def reasoning_cells(runs: list[Run]) -> list[str]:
@@ -183,6 +195,10 @@ def build_parser() -> argparse.ArgumentParser:
         default="task",
         help="columns: one per task (default), or one per Meta-World difficulty group and their mean (MT50 tables)",
     )
+    p.add_argument(
+        "--tasks",
+        help="comma-separated task names: compare only their episodes (e.g. one task of a suite evaluation)",
+    )
     p.add_argument("--out", help="also write the markdown table to this file")
     return p
 
@@ -191,6 +207,11 @@ def cli_main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     try:
         rows = [parse_row(spec) for spec in args.rows]
+        if args.tasks is not None:
+            tasks = {t for t in args.tasks.split(",") if t}
+            if not tasks:
+                raise ValueError(f"--tasks {args.tasks!r}: expected comma-separated task names")
+            rows = [(label, [only_tasks(r, tasks) for r in runs]) for label, runs in rows]
         text = table(rows, args.by)
     except ValueError as exc:
         print(f"avavla compare: {exc}", file=sys.stderr)
