@@ -62,7 +62,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", help="a run folder whose ppo/policy holds a trained critic (train_config.json beside it)")
     ap.add_argument("--rollouts", type=int, default=4, help="independent rollouts (>= 2)")
-    ap.add_argument("--seed", type=int, default=123, help="rollout seed (episode seeds differ from the run's)")
+    ap.add_argument("--seed", type=int, default=123, help="rollout seed (not the run's: new episodes)")
     ap.add_argument("--out", help="also write the figures as JSON here")
     args = ap.parse_args()
     if args.rollouts < 2:
