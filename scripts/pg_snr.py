@@ -11,7 +11,7 @@ share n rho / (1 + (n - 1) rho), so reaching one half takes about (1 - rho) / rh
 reported for all trained weights together and for each module alone.
 No weight changes: the script only measures.
 
-    python scripts/pg_snr.py runs/peg-A --rollouts 4
+    python scripts/pg_snr.py runs/peg-A --rollouts 4 [--set ppo.rollout_reasoning=mean]
 """
 
 from __future__ import annotations
@@ -63,12 +63,23 @@ def main() -> None:
     ap.add_argument("run", help="a run folder whose ppo/policy holds a trained critic (train_config.json beside it)")
     ap.add_argument("--rollouts", type=int, default=4, help="independent rollouts (>= 2)")
     ap.add_argument("--seed", type=int, default=123, help="rollout seed (not the run's: new episodes)")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override the run's config for these rollouts, e.g. ppo.rollout_reasoning=mean (repeatable)",
+    )
     ap.add_argument("--out", help="also write the figures as JSON here")
     args = ap.parse_args()
     if args.rollouts < 2:
         raise SystemExit(f"--rollouts {args.rollouts}: need >= 2 to compare gradients")
     run = Path(args.run)
     cfg_all = TrainConfig.load(run / "train_config.json")
+    overrides = dict(kv.split("=", 1) for kv in args.set if "=" in kv)
+    if len(overrides) < len(args.set):
+        raise SystemExit(f"--set {args.set}: expected KEY=VALUE")
+    cfg_all = cfg_all.override(overrides)
     policy = AVAPolicy.from_pretrained(run / "ppo" / "policy")
     cfg = cfg_all.ppo
     if cfg.reasoning_steps == 0:
@@ -100,6 +111,7 @@ def main() -> None:
     rho = by_group["all"]["mean_cosine"]
     out = {
         "run": str(run),
+        "overrides": overrides,
         "rollouts": args.rollouts,
         "env_steps_per_rollout": steps,
         "episodes": len(successes),
