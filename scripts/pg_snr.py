@@ -28,6 +28,7 @@ import torch
 
 from avavla.envs import resolve_suite
 from avavla.policy import AVAPolicy
+from avavla.training.cli import parse_sets
 from avavla.training.config import TrainConfig
 from avavla.training.ppo import PPOLoss, make_optimizers
 from avavla.training.ppo_rollout import EnvRunner
@@ -76,9 +77,7 @@ def main() -> None:
         raise SystemExit(f"--rollouts {args.rollouts}: need >= 2 to compare gradients")
     run = Path(args.run)
     cfg_all = TrainConfig.load(run / "train_config.json")
-    overrides = dict(kv.split("=", 1) for kv in args.set if "=" in kv)
-    if len(overrides) < len(args.set):
-        raise SystemExit(f"--set {args.set}: expected KEY=VALUE")
+    overrides = parse_sets(args.set)
     cfg_all = cfg_all.override(overrides)
     policy = AVAPolicy.from_pretrained(run / "ppo" / "policy")
     cfg = cfg_all.ppo
@@ -91,7 +90,7 @@ def main() -> None:
         trained = {id(p) for p in make_optimizers(policy, cfg)[1]["policy_optimizer"]}
         named = [(n, p) for n, p in policy.named_parameters() if id(p) in trained]
         loss_fn = PPOLoss(policy, cfg)
-        envs = EnvRunner(policy, tasks, cfg, args.seed, first_episode=0)
+        envs = EnvRunner(policy, tasks, cfg, args.seed)
         try:
             for i in range(args.rollouts):
                 policy.eval()
