@@ -127,9 +127,17 @@ def test_tasks_pairs_a_single_task_evaluation_with_that_task_inside_a_suite_one(
 
 def test_tasks_names_a_folder_without_those_tasks(tmp_path, capsys):
     a = write_eval(tmp_path / "a", {"reach-v3": [1] * 4})
-    assert cli_main([f"bc={a}", "--tasks", "push-v3"]) == 2
+    b = write_eval(tmp_path / "b", {"push-v3": [1] * 4})
+    assert cli_main([f"bc={a}", f"ppo={b}", "--tasks", "push-v3"]) == 2
     err = capsys.readouterr().err
-    assert "no episodes of --tasks ['push-v3']" in err and "reach-v3" in err
+    assert f"{a}/eval_info.json holds no episodes of --tasks ['push-v3']" in err and "reach-v3" in err
+
+
+def test_tasks_refuses_a_name_no_folder_holds(tmp_path, capsys):
+    a = write_eval(tmp_path / "a", {"reach-v3": [1] * 4, "peg-insert-side-v3": [0] * 4})
+    assert cli_main([f"bc={a}", "--tasks", "reach-v3,peg-insert-side"]) == 2  # a misspelt second name
+    err = capsys.readouterr().err
+    assert "['peg-insert-side'], which no folder holds" in err and "peg-insert-side-v3" in err
 
 
 def test_tasks_drops_the_reasoning_of_a_folder_it_cuts_and_keeps_a_whole_one(tmp_path, capsys):

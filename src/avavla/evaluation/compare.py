@@ -211,6 +211,11 @@ def cli_main(argv: list[str]) -> int:
             tasks = {t for t in args.tasks.split(",") if t}
             if not tasks:
                 raise ValueError(f"--tasks {args.tasks!r}: expected comma-separated task names")
+            held = {t for _, runs in rows for r in runs for t, _ in r.episodes}
+            if tasks - held:
+                raise ValueError(
+                    f"--tasks names {sorted(tasks - held)}, which no folder holds (they hold {sorted(held)})"
+                )
             rows = [(label, [only_tasks(r, tasks) for r in runs]) for label, runs in rows]
         text = table(rows, args.by)
     except ValueError as exc:
