@@ -9,9 +9,11 @@ mu: E[cos(g_i, g_j)] ~ |mu|^2 / (|mu|^2 + tr Sigma) = rho, the share of signal i
 gradient (approximately: both gradients' norms are taken as equal). A batch of n rollouts has signal
 share n rho / (1 + (n - 1) rho), so reaching one half takes about (1 - rho) / rho rollouts. rho is
 reported for all trained weights together and for each module alone.
+--lambdas measures several GAE lambdas (across control steps) on the same rollouts, paired: a smaller
+lambda leans on the critic and the immediate (shaped) reward, trading variance for the critic's bias.
 No weight changes: the script only measures.
 
-    python scripts/pg_snr.py runs/peg-A --rollouts 4 [--set ppo.rollout_reasoning=mean]
+    python scripts/pg_snr.py runs/peg-A --rollouts 4 [--set ppo.rollout_reasoning=mean] [--lambdas 0.95,0.5,0]
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ from avavla.envs import resolve_suite
 from avavla.policy import AVAPolicy
 from avavla.training.cli import parse_sets
 from avavla.training.config import TrainConfig
-from avavla.training.ppo import PPOLoss, make_optimizers
+from avavla.training.ppo import PPOLoss, make_optimizers, set_action_log_std
 from avavla.training.ppo_rollout import EnvRunner
 from avavla.training.run import frozen
 from avavla.utils.threads import torch_threads
@@ -41,11 +43,13 @@ def group_of(name: str) -> str:
     return "action_log_std" if name == "model.action_head.log_std" else name.split(".")[1]
 
 
-def policy_gradient(policy: AVAPolicy, loss_fn: PPOLoss, named: list, rollout, cfg) -> dict[str, torch.Tensor]:
-    """{group: flattened gradient} of the clipped policy term over one epoch of minibatches (their mean)."""
-    advantages, returns = rollout.advantages(cfg.gamma, cfg.gae_lambda, cfg.lambda_within_step)
-    usable = rollout.usable_steps()
-    batches = usable[torch.randperm(len(usable))].split(cfg.minibatch_size)
+def policy_gradient(
+    policy: AVAPolicy, loss_fn: PPOLoss, named: list, rollout, cfg, lam: float, perm: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """{group: flattened gradient} of the clipped policy term over one epoch of minibatches (their mean),
+    with GAE lambda `lam` and the rollout's usable steps taken in the order `perm` (a permutation of them)."""
+    advantages, returns = rollout.advantages(cfg.gamma, lam, cfg.lambda_within_step)
+    batches = rollout.usable_steps()[perm].split(cfg.minibatch_size)
     for _, p in named:
         p.grad = None
     for idx in batches:
@@ -71,6 +75,10 @@ def main() -> None:
         metavar="KEY=VALUE",
         help="override the run's config for these rollouts, e.g. ppo.rollout_reasoning=mean (repeatable)",
     )
+    ap.add_argument(
+        "--lambdas",
+        help="comma-separated GAE lambdas to measure on the same rollouts (default: the run's ppo.gae_lambda)",
+    )
     ap.add_argument("--out", help="also write the figures as JSON here")
     args = ap.parse_args()
     if args.rollouts < 2:
@@ -83,9 +91,13 @@ def main() -> None:
     cfg = cfg_all.ppo
     if cfg.reasoning_steps == 0:
         cfg = dataclasses.replace(cfg, reasoning_steps=policy.max_steps)
+    if "ppo.action_log_std" in overrides:  # the checkpoint holds PPO's own log sigma; replace it only when told
+        set_action_log_std(policy, cfg)
+    lambdas = parse_lambdas(args.lambdas, cfg.gae_lambda)
     tasks = resolve_suite(cfg_all.suite)
     torch.manual_seed(args.seed)
-    grads, successes, t0 = [], [], time.perf_counter()
+    grads: dict[float, list] = {lam: [] for lam in lambdas}
+    successes, t0 = [], time.perf_counter()
     with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
         trained = {id(p) for p in make_optimizers(policy, cfg)[1]["policy_optimizer"]}
         named = [(n, p) for n, p in policy.named_parameters() if id(p) in trained]
@@ -96,18 +108,16 @@ def main() -> None:
                 policy.eval()
                 rollout, episodes, steps = envs.collect(policy)
                 policy.train()
-                grads.append(policy_gradient(policy, loss_fn, named, rollout, cfg))
+                perm = torch.randperm(len(rollout.usable_steps()))  # one minibatch order for every lambda
+                for lam in lambdas:
+                    grads[lam].append(policy_gradient(policy, loss_fn, named, rollout, cfg, lam, perm))
                 successes += [e["success"] for e in episodes]
-                print(f"rollout {i}: {steps} env steps, {len(episodes)} episodes, |g| {grads[-1]['all'].norm():.4f}")
+                norms = ", ".join(f"lambda {lam}: {grads[lam][-1]['all'].norm():.4f}" for lam in lambdas)
+                print(f"rollout {i}: {steps} env steps, {len(episodes)} episodes, |g| {norms}")
         finally:
             envs.close()
-    by_group = {}
-    for g in grads[0]:
-        pairs = itertools.combinations(grads, 2)
-        cos = [float(torch.nn.functional.cosine_similarity(a[g], b[g], dim=0)) for a, b in pairs]
-        norms = [float(x[g].norm()) for x in grads]
-        by_group[g] = {"pairwise_cosines": cos, "mean_cosine": float(np.mean(cos)), "mean_norm": float(np.mean(norms))}
-    rho = by_group["all"]["mean_cosine"]
+    by_lambda = {lam: cosines(grads[lam]) for lam in lambdas}
+    first = by_lambda[lambdas[0]]
     out = {
         "run": str(run),
         "overrides": overrides,
@@ -115,17 +125,72 @@ def main() -> None:
         "env_steps_per_rollout": steps,
         "episodes": len(successes),
         "rollout_success": float(np.mean(successes)) if successes else None,
-        "by_group": by_group,  # "all": every trained parameter; the others: one module each
-        "signal_share_one_rollout": rho,
-        "rollouts_for_half_signal": (1 - rho) / rho if rho > 0 else None,
+        # the first lambda's figures (the run's own unless --lambdas says otherwise), then every lambda's
+        "gae_lambda": lambdas[0],
+        **first,
+        "by_lambda": {str(lam): v for lam, v in by_lambda.items()},
         "seconds": time.perf_counter() - t0,
     }
-    for g, v in by_group.items():
-        n = len(v["pairwise_cosines"])
-        print(f"{g:>18}: mean cosine {v['mean_cosine']:+.3f} over {n} pairs, mean |g| {v['mean_norm']:.4f}")
+    for lam, fig in by_lambda.items():
+        print(f"GAE lambda {lam}:")
+        for g, v in fig["by_group"].items():
+            n = len(v["pairwise_cosines"])
+            print(
+                f"{g:>18}: mean cosine {v['mean_cosine']:+.3f} (jackknife SE {v['mean_cosine_se']:.3f}) "
+                f"over {n} pairs, mean |g| {v['mean_norm']:.4f}"
+            )
     print(json.dumps(out, indent=2))
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+
+
+def parse_lambdas(text: str | None, default: float) -> list[float]:
+    """--lambdas "0.95,0.5,0" -> [0.95, 0.5, 0.0]; each in [0, 1]."""
+    if text is None:
+        return [default]
+    try:
+        lambdas = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(f"--lambdas {text!r}: expected comma-separated numbers in [0, 1], e.g. 0.95,0.5,0") from None
+    if not lambdas or any(not 0.0 <= lam <= 1.0 for lam in lambdas):
+        raise SystemExit(f"--lambdas {text!r}: expected comma-separated numbers in [0, 1], e.g. 0.95,0.5,0")
+    return list(dict.fromkeys(lambdas))
+
+
+def mean_pairwise_cosine(grads: list[torch.Tensor]) -> tuple[list[float], float, float]:
+    """Every pair's cosine, their mean, and the mean's jackknife standard error over rollouts (pairs that
+    share a rollout are not independent; leaving one rollout out at a time accounts for it)."""
+    n = len(grads)
+    cos = np.full((n, n), np.nan)
+    for i, j in itertools.combinations(range(n), 2):
+        cos[i, j] = cos[j, i] = float(torch.nn.functional.cosine_similarity(grads[i], grads[j], dim=0))
+    pairs = [cos[i, j] for i, j in itertools.combinations(range(n), 2)]
+    if n < 3:
+        return pairs, float(np.mean(pairs)), float("nan")
+    keep = lambda k: [cos[i, j] for i, j in itertools.combinations(range(n), 2) if k not in (i, j)]  # noqa: E731
+    loo = np.array([np.mean(keep(k)) for k in range(n)])
+    se = float(np.sqrt((n - 1) / n * np.sum((loo - loo.mean()) ** 2)))
+    return pairs, float(np.mean(pairs)), se
+
+
+def cosines(grads: list[dict[str, torch.Tensor]]) -> dict:
+    """Signal share per module and for all weights, from the rollouts' gradients."""
+    by_group = {}
+    for g in grads[0]:
+        pairs, mean, se = mean_pairwise_cosine([x[g] for x in grads])
+        norms = [float(x[g].norm()) for x in grads]
+        by_group[g] = {
+            "pairwise_cosines": pairs,
+            "mean_cosine": mean,
+            "mean_cosine_se": se,
+            "mean_norm": float(np.mean(norms)),
+        }
+    rho = by_group["all"]["mean_cosine"]
+    return {
+        "by_group": by_group,  # "all": every trained parameter; the others: one module each
+        "signal_share_one_rollout": rho,
+        "rollouts_for_half_signal": (1 - rho) / rho if rho > 0 else None,
+    }
 
 
 if __name__ == "__main__":
