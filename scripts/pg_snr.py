@@ -136,12 +136,16 @@ def main() -> None:
         for g, v in fig["by_group"].items():
             n = len(v["pairwise_cosines"])
             print(
-                f"{g:>18}: mean cosine {v['mean_cosine']:+.3f} (jackknife SE {v['mean_cosine_se']:.3f}) "
+                f"{g:>18}: mean cosine {v['mean_cosine']:+.3f} (jackknife SE {fmt_se(v['mean_cosine_se'])}) "
                 f"over {n} pairs, mean |g| {v['mean_norm']:.4f}"
             )
     print(json.dumps(out, indent=2))
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+
+
+def fmt_se(se: float | None) -> str:
+    return "n/a, 2 rollouts" if se is None else f"{se:.3f}"
 
 
 def parse_lambdas(text: str | None, default: float) -> list[float]:
@@ -157,20 +161,20 @@ def parse_lambdas(text: str | None, default: float) -> list[float]:
     return list(dict.fromkeys(lambdas))
 
 
-def mean_pairwise_cosine(grads: list[torch.Tensor]) -> tuple[list[float], float, float]:
-    """Every pair's cosine, their mean, and the mean's jackknife standard error over rollouts (pairs that
-    share a rollout are not independent; leaving one rollout out at a time accounts for it)."""
+def mean_pairwise_cosine(grads: list[torch.Tensor]) -> tuple[list[float], float, float | None]:
+    """Every pair's cosine, their mean, and the mean's jackknife standard error over rollouts (None below 3
+    rollouts). Pairs that share a rollout are not independent; leaving one rollout out at a time accounts
+    for it."""
     n = len(grads)
-    cos = np.full((n, n), np.nan)
+    cos = np.full((n, n), np.nan)  # the diagonal stays NaN: a rollout is not paired with itself
     for i, j in itertools.combinations(range(n), 2):
         cos[i, j] = cos[j, i] = float(torch.nn.functional.cosine_similarity(grads[i], grads[j], dim=0))
-    pairs = [cos[i, j] for i, j in itertools.combinations(range(n), 2)]
+    pairs = cos[np.triu_indices(n, 1)]
     if n < 3:
-        return pairs, float(np.mean(pairs)), float("nan")
-    keep = lambda k: [cos[i, j] for i, j in itertools.combinations(range(n), 2) if k not in (i, j)]  # noqa: E731
-    loo = np.array([np.mean(keep(k)) for k in range(n)])
+        return pairs.tolist(), float(pairs.mean()), None
+    loo = np.array([np.nanmean(np.delete(np.delete(cos, k, 0), k, 1)) for k in range(n)])
     se = float(np.sqrt((n - 1) / n * np.sum((loo - loo.mean()) ** 2)))
-    return pairs, float(np.mean(pairs)), se
+    return pairs.tolist(), float(pairs.mean()), se
 
 
 def cosines(grads: list[dict[str, torch.Tensor]]) -> dict:
