@@ -152,13 +152,14 @@ def parse_lambdas(text: str | None, default: float) -> list[float]:
     """--lambdas "0.95,0.5,0" -> [0.95, 0.5, 0.0]; each in [0, 1]."""
     if text is None:
         return [default]
+    refusal = SystemExit(f"--lambdas {text!r}: expected comma-separated numbers in [0, 1], e.g. 0.95,0.5,0")
     try:
         lambdas = [float(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise SystemExit(f"--lambdas {text!r}: expected comma-separated numbers in [0, 1], e.g. 0.95,0.5,0") from None
+        raise refusal from None
     if not lambdas or any(not 0.0 <= lam <= 1.0 for lam in lambdas):
-        raise SystemExit(f"--lambdas {text!r}: expected comma-separated numbers in [0, 1], e.g. 0.95,0.5,0")
-    return list(dict.fromkeys(lambdas))
+        raise refusal
+    return list(dict.fromkeys(lambdas))  # in the order given, each once
 
 
 def mean_pairwise_cosine(grads: list[torch.Tensor]) -> tuple[list[float], float, float | None]:
