@@ -52,6 +52,17 @@ def test_text_padding_is_masked(tiny):
     assert torch.isinf(ctx.bias[0, 0, 0, n_vision + 4])
 
 
+def test_eval_mode_caches_instruction_tokens_only_without_autograd():
+    policy = AVAPolicy(AVAConfig.preset("tiny")).eval()
+    cache = policy.model.encoder._text_cache
+    for _ in range(2):  # eval mode with gradients (a gradient of the evaluated policy): every pass its own graph
+        context(policy).obs.pooled.sum().backward()
+    assert not cache
+    with torch.inference_mode():
+        context(policy)
+    assert len(cache) == len(set(fake_obs(policy.config, B)["task"])) > 0  # one entry per distinct instruction
+
+
 def _grad_owners(policy, **forward_kw):
     policy.zero_grad(set_to_none=True)
     batch = fake_obs(policy.config, B, with_action=True)

@@ -4,7 +4,7 @@ Computed once per control step. Where things are must survive it (DESIGN.md sect
 vision tokens carry a learned embedding of their camera and grid position, and the summary
 `pooled` that init, the action head and the critic read is a linear map of the tokens in their
 order ("flatten"), not a mean that any permutation of the image leaves unchanged ("mean").
-The instruction's tokens are cached per string in eval mode: an instruction does not change
+The instruction's tokens are cached per string in eval mode without autograd: an instruction does not change
 within an episode, so a control step pays only for the images, the state MLP and the history
 projection.
 """
@@ -76,7 +76,7 @@ class MultimodalEncoder(nn.Module):
         return super()._load_from_state_dict(*args, **kwargs)
 
     def encode_text(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        if self.training:
+        if self.training or torch.is_grad_enabled():  # a cached row would carry (and free) an old graph
             return self.text(texts)
         missing = sorted({t for t in texts if t not in self._text_cache})
         if missing:
