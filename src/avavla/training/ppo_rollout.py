@@ -351,12 +351,14 @@ class EnvRunner:
         world_size: int = 1,
         async_: bool = True,
         first_episode: int = 0,
+        group_size: int | None = None,
     ):
         from avavla.envs.vector import make_vector_env
         from avavla.evaluation.evaluate import make_eval_env
 
         self.cfg, self.seed, self.rank, self.world, self.count = cfg, seed, rank, world_size, first_episode
-        self.G = cfg.group_size if cfg.advantage == "grouped" else 1
+        # envs per group of one task (env_configs), by default the config's group in grouped mode
+        self.G = group_size or (cfg.group_size if cfg.advantage == "grouped" else 1)
         cfgs = env_configs(policy, tasks, cfg.n_envs, rank, cfg.max_episode_steps, self.G)
         self.env_tasks = [c.task for c in cfgs]  # the env name of each env (self.tasks: its instruction)
         self.venv = make_vector_env(
@@ -435,13 +437,17 @@ class EnvRunner:
         last = torch.from_numpy(chunk[np.arange(self.N), np.maximum(n_exec, 1) - 1].astype(np.float32))
         self.prev_action, self.prev_latent = last, z_final.float().cpu()
         if ended.any():
-            seeds = iter(self._seeds(int(ended.sum())))
-            self.obs, _ = self.venv.reset(
-                seed=[next(seeds) if e else None for e in ended], options={"reset_mask": ended.copy()}
-            )
-            self.prev_action[ended], self.prev_latent[ended] = 0.0, 0.0
-            self.ep_return[ended], self.ep_length[ended], self.ep_best[ended] = 0.0, 0, -np.inf
-            self.phi[ended] = np.nan
+            self.reset_envs(ended, self._seeds(int(ended.sum())))
+
+    def reset_envs(self, mask: np.ndarray, seeds: list[int]) -> None:
+        """Start new episodes in the envs where mask (N,) is set, with seeds in their order."""
+        seeds_it = iter(seeds)
+        self.obs, _ = self.venv.reset(
+            seed=[next(seeds_it) if m else None for m in mask], options={"reset_mask": mask.copy()}
+        )
+        self.prev_action[mask], self.prev_latent[mask] = 0.0, 0.0
+        self.ep_return[mask], self.ep_length[mask], self.ep_best[mask] = 0.0, 0, -np.inf
+        self.phi[mask] = np.nan
 
     def collect(self, policy: AVAPolicy) -> tuple[Rollout, list[dict], int]:
         """cfg.rollout_steps control steps with sampled u and actions: (rollout, finished episodes, env steps)."""

@@ -1,0 +1,188 @@
+"""Antithetic branch rollouts: a policy gradient from paired episodes that differ in one action chunk.
+
+PPO's likelihood-ratio gradient carries ~3-6% signal per 3k-env-step rollout on peg-insert
+(scripts/pg_snr.py, docs/results.md): every later action's noise and the critic's error land in each
+advantage. Meta-World is deterministic, so two envs reset with the same seed and driven by the same
+actions stay in the same state (common random numbers, as in TRPO's "vine" rollouts, Schulman et al.
+2015, sec. 5.2). A pair runs the evaluated policy (mean reasoning, mean actions) up to a random
+decision; there one env executes the mean chunk plus sigma * eps and the other minus it, and both go
+on with the mean policy for `window` decisions. The return gap is then due to eps alone:
+
+    (R+ - R-) / (2 sigma) * eps  ~  grad_mu Q(s, mu)      (a central difference along eps)
+
+and backpropagating it through mu(s; theta) gives a gradient for every trained weight (the
+reasoning runs at its mean, so the reasoning policy, transition and encoder get it through mu).
+The rollouts are the evaluated policy itself: nothing is learnt about a noisier one.
+
+Returns are Stage 3's task reward over the window (success_reward on success, with potential-based
+shaping when ppo.potential_shaping is set: the window then returns gamma^L Phi(s_L) on top, and the
+Phi of the shared start cancels in the gap), discounted by gamma per env step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from avavla.envs import EVAL_SEED_OFFSET
+from avavla.policy import AVAPolicy
+from avavla.policy.inputs import check_observation
+from avavla.training.config import PPOConfig
+from avavla.training.ppo_rollout import EnvRunner, sample_step, unroll_decisions
+
+
+def antithetic_surrogate(
+    mean_chunk: torch.Tensor, eps: torch.Tensor, r_plus: torch.Tensor, r_minus: torch.Tensor, sigma: float
+) -> torch.Tensor:
+    """A loss whose gradient is minus the central-difference policy gradient, averaged over samples.
+
+    mean_chunk: (B, E, A) the policy's mean executed actions at the branch states (normalised, with grad);
+    eps: (B, E, A) the branch directions; r_plus, r_minus: (B,) the two branches' returns."""
+    slope = ((r_plus - r_minus) / (2.0 * sigma)).to(mean_chunk)  # (B,) directional derivative along eps
+    return -(slope[:, None, None] * eps.to(mean_chunk) * mean_chunk).sum((1, 2)).mean()
+
+
+@dataclass
+class BranchBatch:
+    """Branch samples: the state where each pair split, its direction and the two returns."""
+
+    obs: dict  # policy inputs at the branch states (batched), "task" a list
+    eps: torch.Tensor  # (B, E, A)
+    r_plus: torch.Tensor  # (B,)
+    r_minus: torch.Tensor  # (B,)
+    branch_step: torch.Tensor  # (B,) the decision (control step) of its episode where the pair split
+
+    def __len__(self) -> int:
+        return len(self.r_plus)
+
+
+class BranchRunner:
+    """cfg.n_envs envs in pairs (even n_envs), each pair on one task with one seed per episode."""
+
+    def __init__(
+        self,
+        policy: AVAPolicy,
+        tasks: list[str],
+        cfg: PPOConfig,
+        seed: int,
+        sigma: float,
+        window: int,
+        branch_max: int,
+        async_: bool = True,
+    ):
+        if cfg.n_envs < 2 or cfg.n_envs % 2:
+            raise ValueError(f"ppo.n_envs={cfg.n_envs}: branch rollouts need an even number of envs (pairs)")
+        if sigma <= 0 or window < 1 or branch_max < 1:
+            raise ValueError(f"sigma={sigma}, window={window}, branch_max={branch_max}: expected > 0, >= 1, >= 1")
+        self.runner = EnvRunner(policy, tasks, cfg, seed, async_=async_, group_size=2)  # a task per pair
+        self.cfg, self.sigma, self.window, self.branch_max = cfg, sigma, window, branch_max
+        self.P, self.E = cfg.n_envs // 2, policy.config.n_action_steps
+        self.rng = np.random.default_rng(seed)
+        self.seed, self.count = seed, 0
+        self.mismatches = 0  # pairs whose two envs were not in the same state when they split
+        self.env_steps = self.duplicate_steps = 0  # all env steps; the second env's steps before its pair split
+        P = self.P
+        self.t, self.at, self.k = np.zeros(P, int), np.zeros(P, int), np.zeros(P, int)  # decision, split at, since
+        self.ret, self.disc, self.done = np.zeros((P, 2)), np.ones((P, 2)), np.zeros((P, 2), bool)  # per branch
+        self.eps: list[torch.Tensor | None] = [None] * P
+        self.start_obs: list[dict | None] = [None] * P
+        self._start(np.ones(P, bool))
+
+    def _start(self, pairs: np.ndarray) -> None:
+        """New episodes (one seed per pair) and new branch decisions for the pairs set in pairs (P,)."""
+        n = int(pairs.sum())
+        seeds = [(self.seed + self.count + i) % EVAL_SEED_OFFSET for i in range(n)]
+        self.count += n
+        self.runner.reset_envs(np.repeat(pairs, 2), [s for s in seeds for _ in range(2)])
+        self.t[pairs], self.k[pairs] = 0, -1  # k: decisions since the split, -1 before it
+        self.at[pairs] = self.rng.integers(0, self.branch_max, n)
+        self.ret[pairs], self.disc[pairs], self.done[pairs] = 0.0, 1.0, False
+
+    def collect(self, policy: AVAPolicy, n_samples: int) -> BranchBatch:
+        """Run the pairs until n_samples branches have finished."""
+        samples: list[tuple] = []
+        gamma, K = self.cfg.gamma, self.cfg.reasoning_steps or policy.max_steps
+        while len(samples) < n_samples:
+            obs = self.runner.policy_obs()
+            chunk = sample_step(policy, obs, K, "mean", "mean").action[:, : self.E].cpu()  # (N, E, A) normalised
+            trunk = self.k < 0
+            chunk[1::2][trunk] = chunk[0::2][trunk]  # one action for both envs of a pair until it splits
+            for p in np.flatnonzero(trunk & (self.t == self.at)):
+                self._split(p, obs, chunk)
+            active = ~self.done.reshape(-1)  # an env whose branch ended is frozen (EpisodeLatch): not counted
+            reward, ended, n_exec, _ = self.runner.execute(policy.normalizer.unaction(chunk).numpy())
+            self.env_steps += int(n_exec[active].sum())
+            self.duplicate_steps += int(n_exec[1::2][self.k < 0].sum())
+            finished = self._account(reward.reshape(-1, 2), ended.reshape(-1, 2), n_exec.reshape(-1, 2), gamma)
+            for p in np.flatnonzero(finished):
+                samples.append((self.start_obs[p], self.eps[p], *self.ret[p], self.at[p]))
+            ended_in_trunk = (self.k < 0) & ended.reshape(-1, 2).any(1)  # the episode ended before the split
+            self.t += 1
+            if (finished | ended_in_trunk).any():
+                self._start(finished | ended_in_trunk)
+        return self._batch(samples[:n_samples])
+
+    def _split(self, p: int, obs: dict, chunk: torch.Tensor) -> None:
+        """Pair p splits now: its envs execute the mean chunk plus and minus sigma * eps."""
+        a, b = 2 * p, 2 * p + 1
+        if not all(torch.equal(obs[k][a], obs[k][b]) for k in obs if k != "task"):
+            self.mismatches += 1
+        eps = torch.randn(chunk.shape[1:], generator=torch.Generator().manual_seed(int(self.rng.integers(2**31))))
+        self.eps[p] = eps
+        self.start_obs[p] = {k: v[a] for k, v in obs.items()}
+        mean = chunk[a].clone()
+        chunk[a], chunk[b] = mean + self.sigma * eps, mean - self.sigma * eps
+        self.k[p] = 0
+
+    def _account(self, reward: np.ndarray, ended: np.ndarray, n_exec: np.ndarray, gamma: float) -> np.ndarray:
+        """Add a chunk's rewards to the split pairs' returns; (P,) the pairs whose branches are complete."""
+        split = self.k >= 0
+        live = split[:, None] & ~self.done  # (P, 2)
+        self.ret += np.where(live, self.disc * reward, 0.0)
+        self.disc *= np.where(live, gamma**n_exec, 1.0)
+        self.done |= live & ended
+        self.k[split] += 1
+        return split & (self.done.all(1) | (self.k >= self.window))
+
+    def _batch(self, samples: list[tuple]) -> BranchBatch:
+        obs = {
+            k: ([s[0][k] for s in samples] if k == "task" else torch.stack([s[0][k] for s in samples]))
+            for k in samples[0][0]
+        }
+        return BranchBatch(
+            obs=obs,
+            eps=torch.stack([s[1] for s in samples]),
+            r_plus=torch.tensor([s[2] for s in samples], dtype=torch.float64),
+            r_minus=torch.tensor([s[3] for s in samples], dtype=torch.float64),
+            branch_step=torch.tensor([s[4] for s in samples]),
+        )
+
+    def close(self) -> None:
+        self.runner.close()
+
+
+def mean_chunk(policy: AVAPolicy, obs: dict, n_steps: int) -> torch.Tensor:
+    """(B, E, A) the evaluated policy's executed mean actions (normalised), differentiable in its weights."""
+    with policy._autocast():
+        ctx = policy.encode(check_observation(obs, policy.config, batched=True), carried=False)
+        dec = unroll_decisions(
+            policy.model, ctx, n_steps, policy.config.n_action_steps, action_mode="mean", reasoning_mode="mean"
+        )
+    return dec.action[:, : policy.config.n_action_steps].float()
+
+
+def branch_gradient_loss(policy: AVAPolicy, batch: BranchBatch, sigma: float, n_steps: int, minibatch: int = 64):
+    """Backpropagate the antithetic surrogate over the batch in minibatches (gradients accumulate,
+    scaled so that they sum to the batch mean). Returns the surrogate's value."""
+    total, B = 0.0, len(batch)
+    for lo in range(0, B, minibatch):
+        idx = slice(lo, min(B, lo + minibatch))
+        obs = {k: v[idx] for k, v in batch.obs.items()}
+        loss = antithetic_surrogate(
+            mean_chunk(policy, obs, n_steps), batch.eps[idx], batch.r_plus[idx], batch.r_minus[idx], sigma
+        ) * ((idx.stop - idx.start) / B)
+        loss.backward()
+        total += float(loss.detach())
+    return total

@@ -1,0 +1,88 @@
+"""Antithetic branch rollouts (training/branch.py): the estimator's arithmetic and the paired envs."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from avavla.policy import AVAPolicy
+from avavla.training.branch import BranchBatch, BranchRunner, antithetic_surrogate, branch_gradient_loss
+from avavla.training.config import TrainConfig
+from avavla.utils.fake import fake_obs
+
+
+def test_central_differences_along_the_basis_recover_a_quadratic_returns_gradient():
+    # R(x) = -|x - x*|^2: a central difference is exact for a quadratic, so along the d basis directions the
+    # surrogate's gradient is -grad R(mu) / d (the batch mean of slope_i * e_i)
+    E, A, sigma = 2, 3, 0.3
+    mu = torch.randn(1, E, A, dtype=torch.float64)
+    target = torch.randn(E, A, dtype=torch.float64)
+    ret = lambda x: -((x - target) ** 2).sum()  # noqa: E731
+    d = E * A
+    eps = torch.eye(d, dtype=torch.float64).reshape(d, E, A)
+    r_plus = torch.stack([ret(mu[0] + sigma * e) for e in eps])
+    r_minus = torch.stack([ret(mu[0] - sigma * e) for e in eps])
+    chunks = mu.expand(d, E, A).clone().requires_grad_(True)
+    antithetic_surrogate(chunks, eps, r_plus, r_minus, sigma).backward()
+    true_grad = -2.0 * (mu[0] - target)  # dR/dmu
+    torch.testing.assert_close(-chunks.grad.sum(0), true_grad / d)
+
+
+def test_equal_returns_give_no_gradient_and_the_sign_follows_the_better_branch():
+    eps = torch.ones(2, 1, 1)
+    chunk = torch.zeros(2, 1, 1, requires_grad=True)
+    antithetic_surrogate(chunk, eps, torch.tensor([1.0, 0.0]), torch.tensor([1.0, 1.0]), 0.1).backward()
+    assert chunk.grad[0].item() == 0.0  # both branches returned 1: nothing to learn
+    assert chunk.grad[1].item() > 0.0  # - eps did better: gradient descent on the loss moves mu along - eps
+
+
+def test_branch_runner_refuses_an_odd_number_of_envs():
+    train = TrainConfig.preset_config("tiny")
+    with pytest.raises(ValueError, match="even number of envs"):
+        BranchRunner(AVAPolicy(train.model), ["reach-v3"], dataclasses.replace(train.ppo, n_envs=3), 0, 0.1, 2, 2)
+
+
+@pytest.mark.sim
+def test_pairs_split_from_one_state_and_their_returns_train_the_policy():
+    train = TrainConfig.preset_config("tiny")
+    cfg = dataclasses.replace(train.ppo, n_envs=4, max_episode_steps=40, potential_shaping=True)
+    policy = AVAPolicy(train.model).eval()
+    runner = BranchRunner(policy, ["reach-v3", "push-v3"], cfg, seed=0, sigma=0.5, window=3, branch_max=4, async_=False)
+    try:
+        assert runner.runner.tasks[0] == runner.runner.tasks[1] != runner.runner.tasks[2] == runner.runner.tasks[3]
+        batch = runner.collect(policy, 6)
+    finally:
+        runner.close()
+    E, A = policy.config.n_action_steps, policy.config.action_dim
+    assert len(batch) == 6 and batch.eps.shape == (6, E, A) and len(batch.obs["task"]) == 6
+    assert runner.mismatches == 0  # Meta-World is deterministic: a pair's two envs agree until they split
+    assert torch.all((batch.branch_step >= 0) & (batch.branch_step < 4))
+    # each branch runs <= window chunks after a trunk of branch_step chunks, both envs: a bound that can fail
+    assert 0 < runner.env_steps <= int(2 * (batch.branch_step.max() + 3 + 1) * E * runner.P * 20)
+    assert runner.duplicate_steps < runner.env_steps
+    assert torch.all(batch.r_plus != batch.r_minus)  # shaped returns: a sigma 0.5 chunk moves the arm measurably
+    params = [p for p in policy.parameters() if p.requires_grad]
+    for p in params:
+        p.grad = None
+    branch_gradient_loss(policy, batch, 0.5, policy.max_steps, minibatch=4)  # two minibatches
+    head = policy.model.action_head
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
+    reasoning = policy.model.reasoning_policy
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in reasoning.parameters())  # through mu
+
+
+def test_gradient_minibatches_sum_to_the_whole_batch_gradient():
+    policy = AVAPolicy(TrainConfig.preset_config("tiny").model).eval()
+    obs = fake_obs(policy.config, batch_size=5)
+    E, A = policy.config.n_action_steps, policy.config.action_dim
+    g = torch.Generator().manual_seed(0)
+    batch = BranchBatch(
+        obs, torch.randn(5, E, A, generator=g), torch.randn(5, generator=g), torch.zeros(5), torch.zeros(5)
+    )
+    grads = []
+    for minibatch in (5, 2):
+        policy.zero_grad(set_to_none=True)
+        branch_gradient_loss(policy, batch, 0.2, 2, minibatch=minibatch)
+        grads.append(policy.model.action_head.trunk[-1].weight.grad.clone())
+    assert grads[0].abs().sum() > 0
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-6)
