@@ -11,9 +11,12 @@ share n rho / (1 + (n - 1) rho), so reaching one half takes about (1 - rho) / rh
 reported for all trained weights together and for each module alone.
 --lambdas measures several GAE lambdas (across control steps) on the same rollouts, paired: a smaller
 lambda leans on the critic and the immediate (shaped) reward, trading variance for the critic's bias.
+--estimator branch measures the antithetic branch estimator instead (training/branch.py): each estimate
+is --samples pairs of envs that split once from a shared state, with the evaluated (mean) policy.
 No weight changes: the script only measures.
 
     python scripts/pg_snr.py runs/peg-A --rollouts 4 [--set ppo.rollout_reasoning=mean] [--lambdas 0.95,0.5,0]
+    python scripts/pg_snr.py runs/peg-A --rollouts 8 --estimator branch --samples 12 --sigma 0.1
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import torch
 
 from avavla.envs import resolve_suite
 from avavla.policy import AVAPolicy
+from avavla.training.branch import BranchRunner, branch_gradient_loss
 from avavla.training.cli import parse_sets
 from avavla.training.config import TrainConfig
 from avavla.training.ppo import PPOLoss, make_optimizers, set_action_log_std
@@ -55,6 +59,11 @@ def policy_gradient(
     for idx in batches:
         terms, _ = loss_fn(rollout.minibatch(idx, advantages, returns))
         (terms["policy"] / len(batches)).backward()
+    return grouped_gradients(named)
+
+
+def grouped_gradients(named: list) -> dict[str, torch.Tensor]:
+    """{group: flattened .grad} of the named parameters (zeros where none), and "all" of them together."""
     groups: dict[str, list] = {}
     for name, p in named:
         groups.setdefault(group_of(name), []).append(torch.zeros(p.numel()) if p.grad is None else p.grad.flatten())
@@ -79,6 +88,19 @@ def main() -> None:
         "--lambdas",
         help="comma-separated GAE lambdas to measure on the same rollouts (default: the run's ppo.gae_lambda)",
     )
+    ap.add_argument(
+        "--estimator",
+        choices=("ppo", "branch"),
+        default="ppo",
+        help="ppo: the clipped likelihood-ratio term on one rollout; branch: antithetic branch rollouts from "
+        "paired envs (training/branch.py), --samples pairs per estimate",
+    )
+    ap.add_argument("--samples", type=int, default=12, help="branch: branch pairs per gradient estimate")
+    ap.add_argument("--sigma", type=float, default=0.1, help="branch: the chunk's offset, in normalised action units")
+    ap.add_argument("--window", type=int, default=10, help="branch: control steps each branch runs after the split")
+    ap.add_argument(
+        "--branch-max", type=int, default=40, help="branch: the split comes at a control step drawn from [0, this)"
+    )
     ap.add_argument("--out", help="also write the figures as JSON here")
     args = ap.parse_args()
     if args.rollouts < 2:
@@ -96,6 +118,8 @@ def main() -> None:
     lambdas = parse_lambdas(args.lambdas, cfg.gae_lambda)
     tasks = resolve_suite(cfg_all.suite)
     torch.manual_seed(args.seed)
+    if args.estimator == "branch":
+        return branch_main(args, run, overrides, policy, cfg, tasks)
     grads: dict[float, list] = {lam: [] for lam in lambdas}
     successes, t0 = [], time.perf_counter()
     with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
@@ -132,16 +156,69 @@ def main() -> None:
         "seconds": time.perf_counter() - t0,
     }
     for lam, fig in by_lambda.items():
-        print(f"GAE lambda {lam}:")
-        for g, v in fig["by_group"].items():
-            n = len(v["pairwise_cosines"])
-            print(
-                f"{g:>18}: mean cosine {v['mean_cosine']:+.3f} (jackknife SE {fmt_se(v['mean_cosine_se'])}) "
-                f"over {n} pairs, mean |g| {v['mean_norm']:.4f}"
-            )
+        print_figures(f"GAE lambda {lam}", fig)
     print(json.dumps(out, indent=2))
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+
+
+def branch_main(args, run: Path, overrides: dict, policy: AVAPolicy, cfg, tasks: list[str]) -> None:
+    """--estimator branch: args.rollouts independent estimates of args.samples branch pairs each."""
+    if args.samples < 1:
+        raise SystemExit(f"--samples {args.samples}: need >= 1 branch pair per estimate")
+    grads, slopes, t0 = [], [], time.perf_counter()
+    K = cfg.reasoning_steps or policy.max_steps
+    with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
+        trained = {id(p) for p in make_optimizers(policy, cfg)[1]["policy_optimizer"]}
+        named = [(n, p) for n, p in policy.named_parameters() if id(p) in trained]
+        runner = BranchRunner(policy.eval(), tasks, cfg, args.seed, args.sigma, args.window, args.branch_max)
+        try:
+            for i in range(args.rollouts):
+                steps_before = runner.env_steps
+                batch = runner.collect(policy, args.samples)
+                for _, p in named:
+                    p.grad = None
+                branch_gradient_loss(policy, batch, args.sigma, K)
+                grads.append(grouped_gradients(named))
+                slopes += ((batch.r_plus - batch.r_minus) / (2 * args.sigma)).tolist()
+                print(
+                    f"estimate {i}: {runner.env_steps - steps_before} env steps, {len(batch)} pairs, "
+                    f"returns differ in {int((batch.r_plus != batch.r_minus).sum())}, |g| {grads[-1]['all'].norm():.4f}"
+                )
+        finally:
+            runner.close()
+    fig = cosines(grads)
+    out = {
+        "run": str(run),
+        "estimator": "branch",
+        "overrides": overrides,
+        "rollouts": args.rollouts,
+        "samples": args.samples,
+        "sigma": args.sigma,
+        "window": args.window,
+        "branch_max": args.branch_max,
+        "env_steps_per_rollout": runner.env_steps / args.rollouts,
+        "duplicate_env_steps_per_rollout": runner.duplicate_steps / args.rollouts,  # a pair's second trunk
+        "state_mismatches": runner.mismatches,  # pairs whose envs differed at the split (0: deterministic)
+        "zero_slope_share": float(np.mean(np.asarray(slopes) == 0.0)),
+        "mean_abs_slope": float(np.mean(np.abs(slopes))),
+        **fig,
+        "seconds": time.perf_counter() - t0,
+    }
+    print_figures("branch", fig)
+    print(json.dumps(out, indent=2))
+    if args.out:
+        Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+
+
+def print_figures(title: str, fig: dict) -> None:
+    print(f"{title}:")
+    for g, v in fig["by_group"].items():
+        n = len(v["pairwise_cosines"])
+        print(
+            f"{g:>18}: mean cosine {v['mean_cosine']:+.3f} (jackknife SE {fmt_se(v['mean_cosine_se'])}) "
+            f"over {n} pairs, mean |g| {v['mean_norm']:.4f}"
+        )
 
 
 def fmt_se(se: float | None) -> str:
