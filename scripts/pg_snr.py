@@ -33,7 +33,7 @@ import torch
 
 from avavla.envs import resolve_suite
 from avavla.policy import AVAPolicy
-from avavla.training.branch import BranchRunner, branch_gradient_loss
+from avavla.training.branch import SLOPE_TRANSFORMS, BranchRunner, branch_gradient_loss, branch_slopes
 from avavla.training.cli import parse_sets
 from avavla.training.config import TrainConfig
 from avavla.training.ppo import PPOLoss, make_optimizers, set_action_log_std
@@ -166,7 +166,8 @@ def branch_main(args, run: Path, overrides: dict, policy: AVAPolicy, cfg, tasks:
     """--estimator branch: args.rollouts independent estimates of args.samples branch pairs each."""
     if args.samples < 1:
         raise SystemExit(f"--samples {args.samples}: need >= 1 branch pair per estimate")
-    grads, slopes, t0 = [], [], time.perf_counter()
+    grads: dict[str, list] = {t: [] for t in SLOPE_TRANSFORMS}  # both transforms on the same samples, paired
+    slopes, t0 = [], time.perf_counter()
     K = cfg.reasoning_steps or policy.max_steps
     with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
         trained = {id(p) for p in make_optimizers(policy, cfg)[1]["policy_optimizer"]}
@@ -176,18 +177,21 @@ def branch_main(args, run: Path, overrides: dict, policy: AVAPolicy, cfg, tasks:
             for i in range(args.rollouts):
                 steps_before = runner.env_steps
                 batch = runner.collect(policy, args.samples)
-                for _, p in named:
-                    p.grad = None
-                branch_gradient_loss(policy, batch, args.sigma, K)
-                grads.append(grouped_gradients(named))
-                slopes += ((batch.r_plus - batch.r_minus) / (2 * args.sigma)).tolist()
+                for transform in SLOPE_TRANSFORMS:
+                    for _, p in named:
+                        p.grad = None
+                    slope = branch_slopes(batch.r_plus, batch.r_minus, args.sigma, transform)
+                    branch_gradient_loss(policy, batch, slope, K)
+                    grads[transform].append(grouped_gradients(named))
+                slopes += branch_slopes(batch.r_plus, batch.r_minus, args.sigma).tolist()
                 print(
                     f"estimate {i}: {runner.env_steps - steps_before} env steps, {len(batch)} pairs, "
-                    f"returns differ in {int((batch.r_plus != batch.r_minus).sum())}, |g| {grads[-1]['all'].norm():.4f}"
+                    f"returns differ in {int((batch.r_plus != batch.r_minus).sum())}, "
+                    f"|g| raw {grads['raw'][-1]['all'].norm():.4f}"
                 )
         finally:
             runner.close()
-    fig = cosines(grads)
+    by_transform = {t: cosines(g) for t, g in grads.items()}
     out = {
         "run": str(run),
         "estimator": "branch",
@@ -202,10 +206,14 @@ def branch_main(args, run: Path, overrides: dict, policy: AVAPolicy, cfg, tasks:
         "state_mismatches": runner.mismatches,  # pairs whose envs differed at the split (0: deterministic)
         "zero_slope_share": float(np.mean(np.asarray(slopes) == 0.0)),
         "mean_abs_slope": float(np.mean(np.abs(slopes))),
-        **fig,
+        "max_abs_slope": float(np.max(np.abs(slopes))),
+        # raw slopes' figures, then each transform's
+        **by_transform["raw"],
+        "by_transform": by_transform,
         "seconds": time.perf_counter() - t0,
     }
-    print_figures("branch", fig)
+    for transform, fig in by_transform.items():
+        print_figures(f"branch, {transform} slopes", fig)
     print(json.dumps(out, indent=2))
     if args.out:
         Path(args.out).write_text(json.dumps(out, indent=2) + "\n")

@@ -6,7 +6,13 @@ import pytest
 import torch
 
 from avavla.policy import AVAPolicy
-from avavla.training.branch import BranchBatch, BranchRunner, antithetic_surrogate, branch_gradient_loss
+from avavla.training.branch import (
+    BranchBatch,
+    BranchRunner,
+    antithetic_surrogate,
+    branch_gradient_loss,
+    branch_slopes,
+)
 from avavla.training.config import TrainConfig
 from avavla.utils.fake import fake_obs
 
@@ -23,7 +29,7 @@ def test_central_differences_along_the_basis_recover_a_quadratic_returns_gradien
     r_plus = torch.stack([ret(mu[0] + sigma * e) for e in eps])
     r_minus = torch.stack([ret(mu[0] - sigma * e) for e in eps])
     chunks = mu.expand(d, E, A).clone().requires_grad_(True)
-    antithetic_surrogate(chunks, eps, r_plus, r_minus, sigma).backward()
+    antithetic_surrogate(chunks, eps, branch_slopes(r_plus, r_minus, sigma)).backward()
     true_grad = -2.0 * (mu[0] - target)  # dR/dmu
     torch.testing.assert_close(-chunks.grad.sum(0), true_grad / d)
 
@@ -31,9 +37,20 @@ def test_central_differences_along_the_basis_recover_a_quadratic_returns_gradien
 def test_equal_returns_give_no_gradient_and_the_sign_follows_the_better_branch():
     eps = torch.ones(2, 1, 1)
     chunk = torch.zeros(2, 1, 1, requires_grad=True)
-    antithetic_surrogate(chunk, eps, torch.tensor([1.0, 0.0]), torch.tensor([1.0, 1.0]), 0.1).backward()
+    antithetic_surrogate(chunk, eps, branch_slopes(torch.tensor([1.0, 0.0]), torch.tensor([1.0, 1.0]), 0.1)).backward()
     assert chunk.grad[0].item() == 0.0  # both branches returned 1: nothing to learn
     assert chunk.grad[1].item() > 0.0  # - eps did better: gradient descent on the loss moves mu along - eps
+
+
+def test_rank_slopes_keep_signs_and_order_and_bound_the_tails():
+    r_plus, r_minus = torch.tensor([1.0, 0.0, 0.30, 0.21]), torch.tensor([0.0, 0.02, 0.31, 0.20])
+    raw = branch_slopes(r_plus, r_minus, 0.1)
+    torch.testing.assert_close(raw, torch.tensor([5.0, -0.1, -0.05, 0.05], dtype=torch.float64))
+    rank = branch_slopes(r_plus, r_minus, 0.1, "rank")
+    assert torch.equal(rank.sign(), raw.sign()) and rank.abs().max() == 1.0  # the success pair: rank 4 of 4
+    assert rank[0] / rank[1].abs() == 4.0 / 3.0  # not 50: the tail no longer outweighs the rest
+    with pytest.raises(ValueError, match="expected one of"):
+        branch_slopes(r_plus, r_minus, 0.1, "ranks")
 
 
 def test_branch_runner_refuses_an_odd_number_of_envs():
@@ -64,7 +81,9 @@ def test_pairs_split_from_one_state_and_their_returns_train_the_policy():
     params = [p for p in policy.parameters() if p.requires_grad]
     for p in params:
         p.grad = None
-    branch_gradient_loss(policy, batch, 0.5, policy.max_steps, minibatch=4)  # two minibatches
+    branch_gradient_loss(
+        policy, batch, branch_slopes(batch.r_plus, batch.r_minus, 0.5), policy.max_steps, minibatch=4
+    )  # two minibatches
     head = policy.model.action_head
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in head.parameters())
     reasoning = policy.model.reasoning_policy
@@ -82,7 +101,7 @@ def test_gradient_minibatches_sum_to_the_whole_batch_gradient():
     grads = []
     for minibatch in (5, 2):
         policy.zero_grad(set_to_none=True)
-        branch_gradient_loss(policy, batch, 0.2, 2, minibatch=minibatch)
+        branch_gradient_loss(policy, batch, branch_slopes(batch.r_plus, batch.r_minus, 0.2), 2, minibatch=minibatch)
         grads.append(policy.model.action_head.trunk[-1].weight.grad.clone())
     assert grads[0].abs().sum() > 0
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-6)

@@ -33,15 +33,33 @@ from avavla.training.config import PPOConfig
 from avavla.training.ppo_rollout import EnvRunner, sample_step, unroll_decisions
 
 
-def antithetic_surrogate(
-    mean_chunk: torch.Tensor, eps: torch.Tensor, r_plus: torch.Tensor, r_minus: torch.Tensor, sigma: float
-) -> torch.Tensor:
-    """A loss whose gradient is minus the central-difference policy gradient, averaged over samples.
+SLOPE_TRANSFORMS = ("raw", "rank")
+
+
+def branch_slopes(r_plus: torch.Tensor, r_minus: torch.Tensor, sigma: float, transform: str = "raw") -> torch.Tensor:
+    """(B,) each pair's weight on its direction eps.
+
+    "raw": (R+ - R-) / (2 sigma), the directional derivative along eps; a pair where one branch succeeds
+    and the other does not outweighs the rest by orders of magnitude. "rank": its sign times the rank of
+    its size in the batch over B (in (0, 1]), ES's fitness shaping (Salimans et al. 2017) in antithetic form:
+    robust to those tails, at the cost of the slopes' scale."""
+    if transform not in SLOPE_TRANSFORMS:
+        raise ValueError(f"transform={transform!r}: expected one of {SLOPE_TRANSFORMS}")
+    slope = (r_plus - r_minus).double() / (2.0 * sigma)
+    if transform == "raw":
+        return slope
+    ranks = torch.empty_like(slope)
+    ranks[slope.abs().argsort()] = torch.arange(1, len(slope) + 1, dtype=slope.dtype)
+    return slope.sign() * ranks / len(slope)
+
+
+def antithetic_surrogate(mean_chunk: torch.Tensor, eps: torch.Tensor, slope: torch.Tensor) -> torch.Tensor:
+    """A loss whose gradient is minus the sum over samples of slope * eps backpropagated through the
+    mean chunk, over their number: minus the policy gradient estimate.
 
     mean_chunk: (B, E, A) the policy's mean executed actions at the branch states (normalised, with grad);
-    eps: (B, E, A) the branch directions; r_plus, r_minus: (B,) the two branches' returns."""
-    slope = ((r_plus - r_minus) / (2.0 * sigma)).to(mean_chunk)  # (B,) directional derivative along eps
-    return -(slope[:, None, None] * eps.to(mean_chunk) * mean_chunk).sum((1, 2)).mean()
+    eps: (B, E, A) the branch directions; slope: (B,) from branch_slopes."""
+    return -(slope.to(mean_chunk)[:, None, None] * eps.to(mean_chunk) * mean_chunk).sum((1, 2)).mean()
 
 
 @dataclass
@@ -173,16 +191,18 @@ def mean_chunk(policy: AVAPolicy, obs: dict, n_steps: int) -> torch.Tensor:
     return dec.action[:, : policy.config.n_action_steps].float()
 
 
-def branch_gradient_loss(policy: AVAPolicy, batch: BranchBatch, sigma: float, n_steps: int, minibatch: int = 64):
-    """Backpropagate the antithetic surrogate over the batch in minibatches (gradients accumulate,
-    scaled so that they sum to the batch mean). Returns the surrogate's value."""
+def branch_gradient_loss(
+    policy: AVAPolicy, batch: BranchBatch, slope: torch.Tensor, n_steps: int, minibatch: int = 64
+) -> float:
+    """Backpropagate the antithetic surrogate with the given (B,) slopes over the batch in minibatches
+    (gradients accumulate, scaled so that they sum to the batch mean). Returns the surrogate's value."""
     total, B = 0.0, len(batch)
     for lo in range(0, B, minibatch):
         idx = slice(lo, min(B, lo + minibatch))
         obs = {k: v[idx] for k, v in batch.obs.items()}
-        loss = antithetic_surrogate(
-            mean_chunk(policy, obs, n_steps), batch.eps[idx], batch.r_plus[idx], batch.r_minus[idx], sigma
-        ) * ((idx.stop - idx.start) / B)
+        loss = antithetic_surrogate(mean_chunk(policy, obs, n_steps), batch.eps[idx], slope[idx]) * (
+            (idx.stop - idx.start) / B
+        )
         loss.backward()
         total += float(loss.detach())
     return total
