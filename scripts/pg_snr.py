@@ -97,9 +97,12 @@ def main() -> None:
     )
     ap.add_argument("--samples", type=int, default=12, help="branch: branch pairs per gradient estimate")
     ap.add_argument("--sigma", type=float, default=0.1, help="branch: the chunk's offset, in normalised action units")
-    ap.add_argument("--window", type=int, default=10, help="branch: control steps each branch runs after the split")
+    ap.add_argument("--window", type=int, default=10, help="branch: chunks each branch runs, the split's included")
     ap.add_argument(
-        "--branch-max", type=int, default=40, help="branch: the split comes at a control step drawn from [0, this)"
+        "--branch-max", type=int, default=40, help="branch: the split comes at a control step drawn from [1, this)"
+    )
+    ap.add_argument(
+        "--burn-in", type=int, default=1, help="branch: estimates collected and dropped first (the pairs desynchronise)"
     )
     ap.add_argument("--out", help="also write the figures as JSON here")
     args = ap.parse_args()
@@ -168,12 +171,15 @@ def branch_main(args, run: Path, overrides: dict, policy: AVAPolicy, cfg, tasks:
         raise SystemExit(f"--samples {args.samples}: need >= 1 branch pair per estimate")
     grads: dict[str, list] = {t: [] for t in SLOPE_TRANSFORMS}  # both transforms on the same samples, paired
     slopes, t0 = [], time.perf_counter()
-    K = cfg.reasoning_steps or policy.max_steps
+    K = cfg.reasoning_steps  # main() set 0 to the policy's K_max
     with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
         trained = {id(p) for p in make_optimizers(policy, cfg)[1]["policy_optimizer"]}
         named = [(n, p) for n, p in policy.named_parameters() if id(p) in trained]
         runner = BranchRunner(policy.eval(), tasks, cfg, args.seed, args.sigma, args.window, args.branch_max)
         try:
+            for _ in range(args.burn_in):  # the first collect starts every pair at once: its samples lean early
+                runner.collect(policy, args.samples)
+            burnt = runner.env_steps
             for i in range(args.rollouts):
                 steps_before = runner.env_steps
                 batch = runner.collect(policy, args.samples)
@@ -201,8 +207,9 @@ def branch_main(args, run: Path, overrides: dict, policy: AVAPolicy, cfg, tasks:
         "sigma": args.sigma,
         "window": args.window,
         "branch_max": args.branch_max,
-        "env_steps_per_rollout": runner.env_steps / args.rollouts,
-        "duplicate_env_steps_per_rollout": runner.duplicate_steps / args.rollouts,  # a pair's second trunk
+        "burn_in": args.burn_in,
+        "env_steps_per_rollout": (runner.env_steps - burnt) / args.rollouts,
+        "duplicate_env_step_share": runner.duplicate_steps / runner.env_steps,  # a pair's second trunk (burn-in too)
         "state_mismatches": runner.mismatches,  # pairs whose envs differed at the split (0: deterministic)
         "zero_slope_share": float(np.mean(np.asarray(slopes) == 0.0)),
         "mean_abs_slope": float(np.mean(np.abs(slopes))),

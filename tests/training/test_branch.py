@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -53,10 +54,32 @@ def test_rank_slopes_keep_signs_and_order_and_bound_the_tails():
         branch_slopes(r_plus, r_minus, 0.1, "ranks")
 
 
-def test_branch_runner_refuses_an_odd_number_of_envs():
+def test_branch_runner_refuses_odd_env_counts_and_policies_with_history():
     train = TrainConfig.preset_config("tiny")
     with pytest.raises(ValueError, match="even number of envs"):
         BranchRunner(AVAPolicy(train.model), ["reach-v3"], dataclasses.replace(train.ppo, n_envs=3), 0, 0.1, 2, 2)
+    with_history = AVAPolicy(dataclasses.replace(train.model, history=("action",)))
+    with pytest.raises(ValueError, match="without history"):
+        BranchRunner(with_history, ["reach-v3"], dataclasses.replace(train.ppo, n_envs=2), 0, 0.1, 2, 2)
+
+
+def test_branch_returns_discount_per_env_step_and_ignore_a_frozen_env():
+    # three pairs: 0 and 1 have split (0 earlier: it has a return and a discount so far), 2 is on its trunk
+    runner = object.__new__(BranchRunner)  # the bookkeeping alone, no envs
+    runner.window = 2
+    runner.k = np.array([0, 0, -1])
+    runner.ret, runner.disc = np.array([[0.5, 0.5], [0.0, 0.0], [0.0, 0.0]]), np.array([[0.9, 0.9], [1, 1], [1, 1]])
+    runner.done = np.array([[False, True], [False, False], [False, False]])  # pair 0's second env already ended
+    reward = np.array([[1.0, 1.0], [0.25, 0.0], [3.0, 3.0]])  # the ended env's latch repeats its last reward
+    ended = np.array([[False, False], [True, False], [False, False]])
+    n_exec = np.array([[4, 4], [2, 4], [4, 4]])
+    finished = runner._account(reward, ended, n_exec, gamma=0.5)
+    np.testing.assert_allclose(runner.ret, [[1.4, 0.5], [0.25, 0.0], [0.0, 0.0]])  # trunk rewards not counted
+    np.testing.assert_allclose(runner.disc, [[0.9 / 16, 0.9], [0.25, 1 / 16], [1, 1]])
+    assert runner.done.tolist() == [[False, True], [True, False], [False, False]]
+    assert runner.k.tolist() == [1, 1, -1] and finished.tolist() == [False, False, False]
+    finished = runner._account(np.zeros((3, 2)), np.zeros((3, 2), bool), n_exec, gamma=0.5)
+    assert finished.tolist() == [True, True, False]  # window 2 reached by both split pairs
 
 
 @pytest.mark.sim
@@ -73,10 +96,12 @@ def test_pairs_split_from_one_state_and_their_returns_train_the_policy():
     E, A = policy.config.n_action_steps, policy.config.action_dim
     assert len(batch) == 6 and batch.eps.shape == (6, E, A) and len(batch.obs["task"]) == 6
     assert runner.mismatches == 0  # Meta-World is deterministic: a pair's two envs agree until they split
-    assert torch.all((batch.branch_step >= 0) & (batch.branch_step < 4))
-    # each branch runs <= window chunks after a trunk of branch_step chunks, both envs: a bound that can fail
-    assert 0 < runner.env_steps <= int(2 * (batch.branch_step.max() + 3 + 1) * E * runner.P * 20)
-    assert runner.duplicate_steps < runner.env_steps
+    assert torch.all((batch.branch_step >= 1) & (batch.branch_step < 4))  # Phi(s) is known from decision 1 on
+    # 40-step episodes (10 chunks) that an untrained policy does not finish: every finished sample ran a trunk of
+    # branch_step chunks on both envs, then 3 chunks each; each pair adds at most one cycle unfinished or dropped
+    trunks, cycles = int(batch.branch_step.sum()) * E, int((batch.branch_step + 3).sum()) * 2 * E
+    assert trunks <= runner.duplicate_steps <= trunks + runner.P * 3 * E
+    assert cycles <= runner.env_steps <= cycles + runner.P * 2 * (3 + 3) * E
     assert torch.all(batch.r_plus != batch.r_minus)  # shaped returns: a sigma 0.5 chunk moves the arm measurably
     params = [p for p in policy.parameters() if p.requires_grad]
     for p in params:

@@ -5,18 +5,24 @@ PPO's likelihood-ratio gradient carries ~3-6% signal per 3k-env-step rollout on 
 advantage. Meta-World is deterministic, so two envs reset with the same seed and driven by the same
 actions stay in the same state (common random numbers, as in TRPO's "vine" rollouts, Schulman et al.
 2015, sec. 5.2). A pair runs the evaluated policy (mean reasoning, mean actions) up to a random
-decision; there one env executes the mean chunk plus sigma * eps and the other minus it, and both go
-on with the mean policy for `window` decisions. The return gap is then due to eps alone:
+decision (control step) in [1, branch_max); there one env executes the mean chunk plus sigma * eps and the
+other minus it, and both go on with the mean policy: `window` chunks per branch, the split's included. The
+return gap is then due to eps alone:
 
-    (R+ - R-) / (2 sigma) * eps  ~  grad_mu Q(s, mu)      (a central difference along eps)
+    (R+ - R-) / (2 sigma) * eps  ~  grad_mu Q_window(s, mu)      (a central difference along eps)
 
-and backpropagating it through mu(s; theta) gives a gradient for every trained weight (the
+where Q_window is the window's return below, not the episode's, at states drawn uniformly over the
+split decisions (not weighted by how often the policy visits them),
+
+and backpropagating it through mu(s; theta) gives a gradient of it for every trained weight (the
 reasoning runs at its mean, so the reasoning policy, transition and encoder get it through mu).
 The rollouts are the evaluated policy itself: nothing is learnt about a noisier one.
 
 Returns are Stage 3's task reward over the window (success_reward on success, with potential-based
 shaping when ppo.potential_shaping is set: the window then returns gamma^L Phi(s_L) on top, and the
-Phi of the shared start cancels in the gap), discounted by gamma per env step.
+Phi of the shared start cancels in the gap: hence a split at decision >= 1, where Phi(s) is known), discounted
+by gamma per env step. A split begun in one collect() may finish in the next: collect between weight changes
+only in measurements, or drop what is pending.
 """
 
 from __future__ import annotations
@@ -26,12 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from avavla.envs import EVAL_SEED_OFFSET
 from avavla.policy import AVAPolicy
-from avavla.policy.inputs import check_observation
 from avavla.training.config import PPOConfig
-from avavla.training.ppo_rollout import EnvRunner, sample_step, unroll_decisions
-
+from avavla.training.ppo_rollout import EnvRunner, decide, sample_step
 
 SLOPE_TRANSFORMS = ("raw", "rank")
 
@@ -76,6 +79,15 @@ class BranchBatch:
         return len(self.r_plus)
 
 
+@dataclass
+class _Sample:
+    obs: dict  # one env's policy inputs where its pair split
+    eps: torch.Tensor  # (E, A)
+    r_plus: float
+    r_minus: float
+    branch_step: int
+
+
 class BranchRunner:
     """cfg.n_envs envs in pairs (even n_envs), each pair on one task with one seed per episode."""
 
@@ -92,13 +104,14 @@ class BranchRunner:
     ):
         if cfg.n_envs < 2 or cfg.n_envs % 2:
             raise ValueError(f"ppo.n_envs={cfg.n_envs}: branch rollouts need an even number of envs (pairs)")
-        if sigma <= 0 or window < 1 or branch_max < 1:
-            raise ValueError(f"sigma={sigma}, window={window}, branch_max={branch_max}: expected > 0, >= 1, >= 1")
+        if sigma <= 0 or window < 1 or branch_max < 2:
+            raise ValueError(f"sigma={sigma}, window={window}, branch_max={branch_max}: expected > 0, >= 1, >= 2")
+        if policy.config.history:  # the pairs feed no h_{t-1}: they would not run the evaluated policy
+            raise ValueError(f"history={policy.config.history}: branch rollouts support policies without history")
         self.runner = EnvRunner(policy, tasks, cfg, seed, async_=async_, group_size=2)  # a task per pair
         self.cfg, self.sigma, self.window, self.branch_max = cfg, sigma, window, branch_max
         self.P, self.E = cfg.n_envs // 2, policy.config.n_action_steps
         self.rng = np.random.default_rng(seed)
-        self.seed, self.count = seed, 0
         self.mismatches = 0  # pairs whose two envs were not in the same state when they split
         self.env_steps = self.duplicate_steps = 0  # all env steps; the second env's steps before its pair split
         P = self.P
@@ -111,16 +124,18 @@ class BranchRunner:
     def _start(self, pairs: np.ndarray) -> None:
         """New episodes (one seed per pair) and new branch decisions for the pairs set in pairs (P,)."""
         n = int(pairs.sum())
-        seeds = [(self.seed + self.count + i) % EVAL_SEED_OFFSET for i in range(n)]
-        self.count += n
+        seeds = self.runner.fresh_seeds(n)  # training seeds, never an evaluation layout
         self.runner.reset_envs(np.repeat(pairs, 2), [s for s in seeds for _ in range(2)])
-        self.t[pairs], self.k[pairs] = 0, -1  # k: decisions since the split, -1 before it
-        self.at[pairs] = self.rng.integers(0, self.branch_max, n)
+        self.t[pairs], self.k[pairs] = 0, -1  # k: chunks run since the split, -1 before it
+        # >= 1: at a reset Phi(s_0) is unknown and execute() takes each env's first step for it, which differs
+        self.at[pairs] = self.rng.integers(1, self.branch_max, n)
         self.ret[pairs], self.disc[pairs], self.done[pairs] = 0.0, 1.0, False
 
     def collect(self, policy: AVAPolicy, n_samples: int) -> BranchBatch:
-        """Run the pairs until n_samples branches have finished."""
-        samples: list[tuple] = []
+        """Run the pairs until n_samples branches have finished (more that finish with the last chunk are dropped)."""
+        if n_samples < 1:
+            raise ValueError(f"n_samples={n_samples}: expected >= 1")
+        samples: list[_Sample] = []
         gamma, K = self.cfg.gamma, self.cfg.reasoning_steps or policy.max_steps
         while len(samples) < n_samples:
             obs = self.runner.policy_obs()
@@ -135,7 +150,7 @@ class BranchRunner:
             self.duplicate_steps += int(n_exec[1::2][self.k < 0].sum())
             finished = self._account(reward.reshape(-1, 2), ended.reshape(-1, 2), n_exec.reshape(-1, 2), gamma)
             for p in np.flatnonzero(finished):
-                samples.append((self.start_obs[p], self.eps[p], *self.ret[p], self.at[p]))
+                samples.append(_Sample(self.start_obs[p], self.eps[p], *self.ret[p], int(self.at[p])))
             ended_in_trunk = (self.k < 0) & ended.reshape(-1, 2).any(1)  # the episode ended before the split
             self.t += 1
             if (finished | ended_in_trunk).any():
@@ -164,17 +179,15 @@ class BranchRunner:
         self.k[split] += 1
         return split & (self.done.all(1) | (self.k >= self.window))
 
-    def _batch(self, samples: list[tuple]) -> BranchBatch:
-        obs = {
-            k: ([s[0][k] for s in samples] if k == "task" else torch.stack([s[0][k] for s in samples]))
-            for k in samples[0][0]
-        }
+    def _batch(self, samples: list[_Sample]) -> BranchBatch:
+        rows = {k: [s.obs[k] for s in samples] for k in samples[0].obs}
+        obs = {k: v if k == "task" else torch.stack(v) for k, v in rows.items()}
         return BranchBatch(
             obs=obs,
-            eps=torch.stack([s[1] for s in samples]),
-            r_plus=torch.tensor([s[2] for s in samples], dtype=torch.float64),
-            r_minus=torch.tensor([s[3] for s in samples], dtype=torch.float64),
-            branch_step=torch.tensor([s[4] for s in samples]),
+            eps=torch.stack([s.eps for s in samples]),
+            r_plus=torch.tensor([s.r_plus for s in samples], dtype=torch.float64),
+            r_minus=torch.tensor([s.r_minus for s in samples], dtype=torch.float64),
+            branch_step=torch.tensor([s.branch_step for s in samples]),
         )
 
     def close(self) -> None:
@@ -183,12 +196,7 @@ class BranchRunner:
 
 def mean_chunk(policy: AVAPolicy, obs: dict, n_steps: int) -> torch.Tensor:
     """(B, E, A) the evaluated policy's executed mean actions (normalised), differentiable in its weights."""
-    with policy._autocast():
-        ctx = policy.encode(check_observation(obs, policy.config, batched=True), carried=False)
-        dec = unroll_decisions(
-            policy.model, ctx, n_steps, policy.config.n_action_steps, action_mode="mean", reasoning_mode="mean"
-        )
-    return dec.action[:, : policy.config.n_action_steps].float()
+    return decide(policy, obs, n_steps, "mean", "mean").action[:, : policy.config.n_action_steps]
 
 
 def branch_gradient_loss(

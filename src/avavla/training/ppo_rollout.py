@@ -127,11 +127,10 @@ def reasoning_rewards(dec: Decisions, cfg: PPOConfig) -> torch.Tensor:
     return -cfg.entropy_coef * dec.reasoning_entropy.float() - cfg.smoothness_coef * dec.smoothness.float()
 
 
-@torch.no_grad()
-def sample_step(
+def decide(
     policy: AVAPolicy, obs: dict, n_steps: int, action_mode: str = "sample", reasoning_mode: str = "sample"
 ) -> Decisions:
-    """Encode once (the model's context caches keys/values for all K iterations), then sample."""
+    """Encode once (the model's context caches keys/values for all K iterations), then sample; differentiable."""
     with policy._autocast():
         ctx = policy.encode(check_observation(obs, policy.config, batched=True), carried=False)
         dec = unroll_decisions(
@@ -143,6 +142,14 @@ def sample_step(
             reasoning_mode=reasoning_mode,
         )
     return Decisions(**{f.name: getattr(dec, f.name).float() for f in dataclasses.fields(dec)})
+
+
+@torch.no_grad()
+def sample_step(
+    policy: AVAPolicy, obs: dict, n_steps: int, action_mode: str = "sample", reasoning_mode: str = "sample"
+) -> Decisions:
+    """decide() without autograd: a rollout's decisions."""
+    return decide(policy, obs, n_steps, action_mode, reasoning_mode)
 
 
 @torch.no_grad()
@@ -365,7 +372,7 @@ class EnvRunner:
             cfgs, async_=async_, autoreset_mode=gym.vector.AutoresetMode.DISABLED, env_fn=make_eval_env
         )
         self.N, self.pcfg = cfg.n_envs, policy.config
-        obs, info = self.venv.reset(seed=self._seeds(self.N))
+        obs, info = self.venv.reset(seed=self.fresh_seeds(self.N))
         self.tasks = [str(t) for t in info["task"]]
         self.obs = obs
         self.prev_action = torch.zeros(self.N, self.pcfg.action_dim)
@@ -376,14 +383,15 @@ class EnvRunner:
         # NaN after a reset (the env gives no reward there; the first step's Phi stands in for Phi(s_0))
         self.phi = np.full(self.N, np.nan)
 
-    def _seeds(self, n: int) -> list[int]:
+    def fresh_seeds(self, n: int) -> list[int]:
+        """n new training episode seeds of this rank (see the class docstring)."""
         seeds = [(self.seed + self.rank + self.world * (self.count + i)) % EVAL_SEED_OFFSET for i in range(n)]
         self.count += n
         return seeds
 
     def _group_seeds(self) -> list[int]:
         """One fresh seed per group, repeated for its G envs: the episodes of a group start alike."""
-        return [s for s in self._seeds(self.N // self.G) for _ in range(self.G)]
+        return [s for s in self.fresh_seeds(self.N // self.G) for _ in range(self.G)]
 
     def policy_obs(self) -> dict:
         """The current observation in the policy's input format (batched over envs, CPU tensors)."""
@@ -437,7 +445,7 @@ class EnvRunner:
         last = torch.from_numpy(chunk[np.arange(self.N), np.maximum(n_exec, 1) - 1].astype(np.float32))
         self.prev_action, self.prev_latent = last, z_final.float().cpu()
         if ended.any():
-            self.reset_envs(ended, self._seeds(int(ended.sum())))
+            self.reset_envs(ended, self.fresh_seeds(int(ended.sum())))
 
     def reset_envs(self, mask: np.ndarray, seeds: list[int]) -> None:
         """Start new episodes in the envs where mask (N,) is set, with seeds in their order."""
