@@ -158,11 +158,7 @@ def main() -> None:
         "by_lambda": {str(lam): v for lam, v in by_lambda.items()},
         "seconds": time.perf_counter() - t0,
     }
-    for lam, fig in by_lambda.items():
-        print_figures(f"GAE lambda {lam}", fig)
-    print(json.dumps(out, indent=2))
-    if args.out:
-        Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    report(out, {f"GAE lambda {lam}": fig for lam, fig in by_lambda.items()}, args.out)
 
 
 def branch_main(args, run: Path, overrides: dict, policy: AVAPolicy, cfg, tasks: list[str]) -> None:
@@ -219,11 +215,16 @@ def branch_main(args, run: Path, overrides: dict, policy: AVAPolicy, cfg, tasks:
         "by_transform": by_transform,
         "seconds": time.perf_counter() - t0,
     }
-    for transform, fig in by_transform.items():
-        print_figures(f"branch, {transform} slopes", fig)
+    report(out, {f"branch, {t} slopes": fig for t, fig in by_transform.items()}, args.out)
+
+
+def report(out: dict, figures: dict[str, dict], path: str | None) -> None:
+    """Print each titled set of figures, then the whole result as JSON (also to path when given)."""
+    for title, fig in figures.items():
+        print_figures(title, fig)
     print(json.dumps(out, indent=2))
-    if args.out:
-        Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
+    if path:
+        Path(path).write_text(json.dumps(out, indent=2) + "\n")
 
 
 def print_figures(title: str, fig: dict) -> None:
