@@ -1,6 +1,7 @@
 """Antithetic branch rollouts (training/branch.py): the estimator's arithmetic and the paired envs."""
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -14,7 +15,7 @@ from avavla.training.branch import (
     branch_gradient_loss,
     branch_slopes,
 )
-from avavla.training.config import TrainConfig
+from avavla.training.config import PPOConfig, TrainConfig
 from avavla.utils.fake import fake_obs
 
 
@@ -130,3 +131,46 @@ def test_gradient_minibatches_sum_to_the_whole_batch_gradient():
         grads.append(policy.model.action_head.trunk[-1].weight.grad.clone())
     assert grads[0].abs().sum() > 0
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-6)
+
+
+def test_branch_estimator_settings_are_validated():
+    with pytest.raises(ValueError, match="even n_envs"):
+        PPOConfig(estimator="branch", n_envs=3)
+    with pytest.raises(ValueError, match="branch_max=1"):
+        PPOConfig(estimator="branch", branch_max=1)
+    with pytest.raises(ValueError, match="branch_slopes"):
+        PPOConfig(estimator="branch", branch_slopes="ranked")
+    PPOConfig(estimator="branch", n_envs=4)  # a valid one
+
+
+@pytest.mark.sim
+def test_stage3_with_the_branch_estimator_trains_an_l1_head_and_logs_its_figures(tmp_path):
+    from avavla.training.ppo import run_ppo
+    from avavla.training.run import JsonlLogger, StageRun
+
+    train = TrainConfig.preset_config("tiny")
+    policy = AVAPolicy(dataclasses.replace(train.model, action_head="l1"))  # mean actions only: no Gaussian needed
+    cfg = dataclasses.replace(
+        train.ppo,
+        estimator="branch",
+        iterations=2,
+        n_envs=2,
+        branch_pairs=2,
+        branch_window=2,
+        branch_max=3,
+        max_episode_steps=40,
+        potential_shaping=True,
+    )
+    head = policy.model.action_head.trunk[-1].weight.detach().clone()
+    gate = {k: v.clone() for k, v in policy.model.exit_gate.state_dict().items()}
+    run = StageRun(stage="ppo", root=tmp_path, logger=JsonlLogger(tmp_path / "log.jsonl", True), show_progress=False)
+    metrics = run_ppo(policy, cfg, run, ["reach-v3"], async_envs=False)
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2]
+    for key in ("losses/branch_surrogate", "charts/branch_pairs", "charts/branch_mean_abs_slope", "charts/SPS"):
+        assert all(key in r for r in rows), key
+    assert rows[0]["charts/branch_pairs"] == 2 and rows[-1]["charts/branch_state_mismatches"] == 0
+    assert metrics["charts/env_steps"] > 0 and run.status()["done"]
+    assert not torch.equal(head, policy.model.action_head.trunk[-1].weight)  # one optimiser step per iteration
+    for k, v in policy.model.exit_gate.state_dict().items():
+        torch.testing.assert_close(v, gate[k])  # Stage 4 calibrates the gate

@@ -27,6 +27,8 @@ only in measurements, or drop what is pending.
 
 from __future__ import annotations
 
+import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +37,8 @@ import torch
 from avavla.policy import AVAPolicy
 from avavla.training.config import PPOConfig
 from avavla.training.ppo_rollout import EnvRunner, decide, sample_step
+from avavla.training.run import clip_and_step
+from avavla.training.supervised import EMA
 
 SLOPE_TRANSFORMS = ("raw", "rank")
 
@@ -101,6 +105,7 @@ class BranchRunner:
         window: int,
         branch_max: int,
         async_: bool = True,
+        first_episode: int = 0,
     ):
         if cfg.n_envs < 2 or cfg.n_envs % 2:
             raise ValueError(f"ppo.n_envs={cfg.n_envs}: branch rollouts need an even number of envs (pairs)")
@@ -108,7 +113,8 @@ class BranchRunner:
             raise ValueError(f"sigma={sigma}, window={window}, branch_max={branch_max}: expected > 0, >= 1, >= 2")
         if policy.config.history:  # the pairs feed no h_{t-1}: they would not run the evaluated policy
             raise ValueError(f"history={policy.config.history}: branch rollouts support policies without history")
-        self.runner = EnvRunner(policy, tasks, cfg, seed, async_=async_, group_size=2)  # a task per pair
+        # a task per pair; first_episode: fresh seeds after a resume
+        self.runner = EnvRunner(policy, tasks, cfg, seed, async_=async_, first_episode=first_episode, group_size=2)
         self.cfg, self.sigma, self.window, self.branch_max = cfg, sigma, window, branch_max
         self.P, self.E = cfg.n_envs // 2, policy.config.n_action_steps
         self.rng = np.random.default_rng(seed)
@@ -214,3 +220,53 @@ def branch_gradient_loss(
         loss.backward()
         total += float(loss.detach())
     return total
+
+
+def branch_iteration(
+    policy: AVAPolicy,
+    loss_fn: torch.nn.Module,
+    optimizers: dict,
+    params: dict,
+    envs: BranchRunner,
+    cfg: PPOConfig,
+    demos: Iterator[dict] | None,
+    ema: EMA | None = None,
+) -> tuple[dict, int]:
+    """Stage 3 with ppo.estimator="branch": cfg.branch_pairs branch pairs, then one policy-optimiser step on
+    their surrogate (and the demonstrations' BC term, through loss_fn, when demos are given). Returns
+    (metrics, env steps). Pairs still running when the update lands finish under the new weights: their
+    slopes are a step old, the small price of not restarting every pair in step (which biases the next
+    batch towards early splits, see scripts/pg_snr.py --burn-in)."""
+    t0, steps_before = time.perf_counter(), envs.env_steps
+    policy.eval()  # the estimate is of the evaluated policy: rollouts and the surrogate both in eval mode
+    batch = envs.collect(policy, cfg.branch_pairs)
+    t1 = time.perf_counter()
+    optimizer = optimizers["policy_optimizer"]
+    optimizer.zero_grad(set_to_none=True)
+    slope = branch_slopes(batch.r_plus, batch.r_minus, cfg.branch_sigma, cfg.branch_slopes)
+    metrics = {"losses/branch_surrogate": branch_gradient_loss(policy, batch, slope, cfg.reasoning_steps)}
+    if demos is not None:
+        policy.train()  # the BC term as Stage 3 always computes it (augmentation, dropout)
+        terms, stats = loss_fn(None, next(demos))
+        sum(terms.values()).backward()
+        metrics["losses/bc_loss"] = float(stats["bc_loss"])
+    metrics["losses/policy_grad_norm"] = clip_and_step(optimizer, params["policy_optimizer"], cfg.grad_clip)
+    if ema is not None:
+        ema.update()
+    for opt in optimizers.values():
+        opt.zero_grad(set_to_none=True)
+    env_steps, t2 = envs.env_steps - steps_before, time.perf_counter()
+    slopes = (batch.r_plus - batch.r_minus).abs() / (2 * cfg.branch_sigma)
+    metrics.update(
+        {
+            "charts/SPS": env_steps / (t2 - t0),
+            "charts/rollout_SPS": env_steps / (t1 - t0),
+            "charts/branch_pairs": len(batch),
+            "charts/branch_return": float(torch.cat([batch.r_plus, batch.r_minus]).mean()),
+            "charts/branch_mean_abs_slope": float(slopes.mean()),
+            "charts/branch_max_abs_slope": float(slopes.max()),
+            "charts/branch_state_mismatches": envs.mismatches,  # 0 while the simulator is deterministic
+            "charts/mean_reasoning_iterations": float(cfg.reasoning_steps),
+        }
+    )
+    return metrics, env_steps

@@ -167,6 +167,17 @@ class PPOConfig:
     # EMA of the policy's weights over its optimiser steps, saved as the stage's policy (as Stages 1-2 do);
     # rollouts and updates use the raw weights. 0: off, the last iterate is saved
     ema_decay: float = 0.0
+    # "ppo": the clipped likelihood-ratio update on rollouts (above). "branch": one policy-optimiser step per
+    # iteration on antithetic branch rollouts of the evaluated (mean) policy (training/branch.py): pairs of
+    # envs split once by +-branch_sigma x eps; no critic, no action noise; bc_coef's term rides along
+    estimator: str = "ppo"
+    branch_pairs: int = 48  # "branch": finished pairs per update (~11k env steps at the defaults on peg-insert)
+    branch_sigma: float = 0.1  # "branch": the split chunk's offset, in normalised action units
+    branch_window: int = 10  # "branch": chunks each branch runs, the split's included
+    branch_max: int = 40  # "branch": a pair splits at a control step drawn from [1, branch_max)
+    # "branch": "rank" weighs each pair's direction by its slope's sign x rank (the only form with measurable
+    # signal, docs/results.md); "raw" by (R+ - R-) / (2 sigma)
+    branch_slopes: str = "rank"
     max_episode_steps: int = 500  # env step limit during rollouts (the evaluation protocol's horizon)
     log_every: int = 1  # iterations between log.jsonl lines
     ckpt_every: int = 5  # iterations between resumable checkpoints
@@ -225,11 +236,25 @@ class PPOConfig:
                 f"advantage='grouped' needs group_size >= 2 dividing n_envs; got group_size="
                 f"{self.group_size}, n_envs={self.n_envs}"
             )
+        if self.estimator == "branch" and (
+            self.n_envs % 2 or self.branch_pairs < 1 or self.branch_sigma <= 0 or self.branch_window < 1
+        ):
+            raise ValueError(
+                f"ppo.estimator='branch' needs an even n_envs (pairs), branch_pairs >= 1, branch_sigma > 0 and "
+                f"branch_window >= 1; got n_envs={self.n_envs}, branch_pairs={self.branch_pairs}, "
+                f"branch_sigma={self.branch_sigma}, branch_window={self.branch_window}"
+            )
+        if self.estimator == "branch" and self.branch_max < 2:
+            raise ValueError(f"ppo.branch_max={self.branch_max}: expected >= 2 (splits come at steps 1 .. max - 1)")
+        if self.estimator == "branch" and self.self_imitation_steps:
+            raise ValueError("ppo.self_imitation_steps needs grouped PPO rollouts, not ppo.estimator='branch'")
         for name, options in (
             ("reasoning_reward", ("none", "paper")),
             ("rollout_actions", ("mean", "sample")),
             ("rollout_reasoning", ("mean", "sample")),
             ("advantage", ("gae", "grouped")),
+            ("estimator", ("ppo", "branch")),
+            ("branch_slopes", ("raw", "rank")),
         ):
             if getattr(self, name) not in options:
                 lookup(f"ppo.{name}", getattr(self, name), dict.fromkeys(options))

@@ -24,6 +24,7 @@ from torch import nn
 
 from avavla.policy import AVAPolicy
 from avavla.policy.inputs import check_observation
+from avavla.training.branch import BranchRunner, branch_iteration
 from avavla.training.config import PPOConfig
 from avavla.training.ppo_rollout import Decisions, EnvRunner, Rollout, unroll_decisions
 from avavla.training.run import StageRun, clip_and_step, frozen
@@ -305,7 +306,7 @@ def train_iteration(
 
 
 def check_ppo(policy: AVAPolicy, cfg: PPOConfig, tasks: list[str], demos) -> None:
-    if policy.config.action_head == "l1":
+    if policy.config.action_head == "l1" and cfg.estimator == "ppo":  # branch rollouts need only the mean
         raise ValueError(
             "PPO samples action chunks and needs their log-probabilities, but action_head='l1' is "
             "deterministic; train from Stage 1 on with model.action_head='gaussian' "
@@ -342,6 +343,21 @@ def set_action_log_std(policy: AVAPolicy, cfg: PPOConfig) -> None:
         raise ValueError(f"ppo.action_log_std needs model.action_head='gaussian', not {head.kind!r}")
     with torch.no_grad():
         head.log_std.fill_(cfg.action_log_std)
+
+
+def make_runner(
+    policy: AVAPolicy, tasks: list[str], cfg: PPOConfig, run: StageRun, async_envs: bool, start: int
+) -> EnvRunner | BranchRunner:
+    """This rank's envs for cfg.estimator, with fresh episode seeds after a resume at iteration start."""
+    if cfg.estimator == "branch":
+        if run.dist.world_size > 1:  # its surrogate backpropagates outside the DDP-wrapped loss
+            raise ValueError("ppo.estimator='branch' runs on one process; launch it without torchrun")
+        first = start * cfg.branch_pairs * 2
+        return BranchRunner(
+            policy, tasks, cfg, run.seed, cfg.branch_sigma, cfg.branch_window, cfg.branch_max, async_envs, first
+        )
+    first = start * cfg.n_envs * cfg.rollout_steps
+    return EnvRunner(policy, tasks, cfg, run.seed, run.dist.rank, run.dist.world_size, async_envs, first)
 
 
 def run_ppo(
@@ -384,34 +400,28 @@ def run_ppo(
         replay = None
         if cfg.self_imitation_steps:
             replay = SuccessReplay(cfg.self_imitation_capacity, policy.config.chunk_size)
-        envs = EnvRunner(
-            policy,
-            tasks,
-            cfg,
-            run.seed,
-            run.dist.rank,
-            run.dist.world_size,
-            async_envs,
-            first_episode=start * cfg.n_envs * cfg.rollout_steps,
-        )  # fresh seeds after a resume
+        envs = make_runner(policy, tasks, cfg, run, async_envs, start)
         metrics: dict = {}
         try:
             with run.progress(cfg.iterations, initial=start) as bar:
                 for it in range(start, cfg.iterations):
-                    metrics, steps = train_iteration(
-                        policy,
-                        loss_fn,
-                        optimizers,
-                        params,
-                        envs,
-                        cfg,
-                        bc,
-                        run.dist.world_size,
-                        critic_only=cfg.advantage == "gae" and it < cfg.critic_warmup_iterations,
-                        replay=replay,
-                        augment=augment,
-                        ema=ema,  # a disabled EMA's update is a no-op
-                    )
+                    if isinstance(envs, BranchRunner):
+                        metrics, steps = branch_iteration(policy, loss_fn, optimizers, params, envs, cfg, bc, ema)
+                    else:
+                        metrics, steps = train_iteration(
+                            policy,
+                            loss_fn,
+                            optimizers,
+                            params,
+                            envs,
+                            cfg,
+                            bc,
+                            run.dist.world_size,
+                            critic_only=cfg.advantage == "gae" and it < cfg.critic_warmup_iterations,
+                            replay=replay,
+                            augment=augment,
+                            ema=ema,  # a disabled EMA's update is a no-op
+                        )
                     env_steps += steps * run.dist.world_size
                     metrics["charts/env_steps"] = env_steps
                     step = it + 1
