@@ -12,9 +12,8 @@ return gap is then due to eps alone:
     (R+ - R-) / (2 sigma) * eps  ~  grad_mu Q_window(s, mu)      (a central difference along eps)
 
 where Q_window is the window's return below, not the episode's, at states drawn uniformly over the
-split decisions (not weighted by how often the policy visits them),
-
-and backpropagating it through mu(s; theta) gives a gradient of it for every trained weight (the
+split decisions (not weighted by how often the policy visits them); backpropagating it through
+mu(s; theta) gives a gradient of it for every trained weight (the
 reasoning runs at its mean, so the reasoning policy, transition and encoder get it through mu).
 The rollouts are the evaluated policy itself: nothing is learnt about a noisier one.
 
@@ -256,7 +255,7 @@ def branch_iteration(
     for opt in optimizers.values():
         opt.zero_grad(set_to_none=True)
     env_steps, t2 = envs.env_steps - steps_before, time.perf_counter()
-    slopes = (batch.r_plus - batch.r_minus).abs() / (2 * cfg.branch_sigma)
+    slopes = branch_slopes(batch.r_plus, batch.r_minus, cfg.branch_sigma).abs()  # raw sizes, whatever trained
     metrics.update(
         {
             "charts/SPS": env_steps / (t2 - t0),
