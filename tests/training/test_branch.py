@@ -83,6 +83,22 @@ def test_branch_returns_discount_per_env_step_and_ignore_a_frozen_env():
     assert finished.tolist() == [True, True, False]  # window 2 reached by both split pairs
 
 
+def test_window_zero_runs_each_pair_until_both_branches_end():
+    runner = object.__new__(BranchRunner)
+    runner.window = 0
+    runner.k = np.array([0, 0])
+    runner.ret, runner.disc = np.zeros((2, 2)), np.ones((2, 2))
+    runner.done = np.zeros((2, 2), bool)
+    n_exec = np.full((2, 2), 4)
+    for _ in range(50):  # five times the default window: an episode that has not ended keeps its pair running
+        assert not runner._account(np.zeros((2, 2)), np.zeros((2, 2), bool), n_exec, gamma=0.9).any()
+    ended = np.array([[True, False], [True, True]])  # pair 0: one branch succeeded, the other runs on
+    assert runner._account(np.ones((2, 2)), ended, n_exec, gamma=0.9).tolist() == [False, True]
+    ended = np.array([[False, True], [False, False]])
+    assert runner._account(np.zeros((2, 2)), ended, n_exec, gamma=0.9).tolist() == [True, True]
+    assert runner.ret[0, 0] == runner.ret[0, 1] > 0  # the later end adds nothing past a zero reward
+
+
 @pytest.mark.sim
 def test_pairs_split_from_one_state_and_their_returns_train_the_policy():
     train = TrainConfig.preset_config("tiny")
@@ -138,6 +154,8 @@ def test_branch_estimator_settings_are_validated():
         PPOConfig(estimator="branch", n_envs=3)
     with pytest.raises(ValueError, match="branch_max=1"):
         PPOConfig(estimator="branch", branch_max=1)
+    with pytest.raises(ValueError, match="branch_window >= 0"):
+        PPOConfig(estimator="branch", branch_window=-1)
     with pytest.raises(ValueError, match="branch_slopes"):
         PPOConfig(estimator="branch", branch_slopes="ranked")
     PPOConfig(estimator="branch", n_envs=4)  # a valid one

@@ -6,12 +6,12 @@ advantage. Meta-World is deterministic, so two envs reset with the same seed and
 actions stay in the same state (common random numbers, as in TRPO's "vine" rollouts, Schulman et al.
 2015, sec. 5.2). A pair runs the evaluated policy (mean reasoning, mean actions) up to a random
 decision (control step) in [1, branch_max); there one env executes the mean chunk plus sigma * eps and the
-other minus it, and both go on with the mean policy: `window` chunks per branch, the split's included. The
-return gap is then due to eps alone:
+other minus it, and both go on with the mean policy: `window` chunks per branch, the split's included, or
+with window 0 to the episode's end (success or the step limit). The return gap is then due to eps alone:
 
     (R+ - R-) / (2 sigma) * eps  ~  grad_mu Q_window(s, mu)      (a central difference along eps)
 
-where Q_window is the window's return below, not the episode's, at states drawn uniformly over the
+where Q_window is the window's return below (the episode's with window 0), at states drawn uniformly over the
 split decisions (not weighted by how often the policy visits them); backpropagating it through
 mu(s; theta) gives a gradient of it for every trained weight (the
 reasoning runs at its mean, so the reasoning policy, transition and encoder get it through mu).
@@ -108,8 +108,11 @@ class BranchRunner:
     ):
         if cfg.n_envs < 2 or cfg.n_envs % 2:
             raise ValueError(f"ppo.n_envs={cfg.n_envs}: branch rollouts need an even number of envs (pairs)")
-        if sigma <= 0 or window < 1 or branch_max < 2:
-            raise ValueError(f"sigma={sigma}, window={window}, branch_max={branch_max}: expected > 0, >= 1, >= 2")
+        if sigma <= 0 or window < 0 or branch_max < 2:
+            raise ValueError(
+                f"sigma={sigma}, window={window}, branch_max={branch_max}: expected > 0, >= 0 (0: to the episode's "
+                "end), >= 2"
+            )
         if policy.config.history:  # the pairs feed no h_{t-1}: they would not run the evaluated policy
             raise ValueError(f"history={policy.config.history}: branch rollouts support policies without history")
         # a task per pair; first_episode: fresh seeds after a resume
@@ -182,7 +185,7 @@ class BranchRunner:
         self.disc *= np.where(live, gamma**n_exec, 1.0)
         self.done |= live & ended
         self.k[split] += 1
-        return split & (self.done.all(1) | (self.k >= self.window))
+        return split & (self.done.all(1) | ((self.k >= self.window) if self.window else False))
 
     def _batch(self, samples: list[_Sample]) -> BranchBatch:
         rows = {k: [s.obs[k] for s in samples] for k in samples[0].obs}

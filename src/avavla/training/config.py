@@ -173,7 +173,9 @@ class PPOConfig:
     estimator: str = "ppo"
     branch_pairs: int = 48  # "branch": finished pairs per update (~11k env steps at the defaults on peg-insert)
     branch_sigma: float = 0.1  # "branch": the split chunk's offset, in normalised action units
-    branch_window: int = 10  # "branch": chunks each branch runs, the split's included
+    # "branch": chunks each branch runs, the split's included; 0 runs both to their episode's end (success or
+    # max_episode_steps), so that the gap is the episode's return, not a window's
+    branch_window: int = 10
     branch_max: int = 40  # "branch": a pair splits at a control step drawn from [1, branch_max)
     # "branch": "rank" weighs each pair's direction by its slope's sign x rank (the only form with measurable
     # signal, docs/results.md); "raw" by (R+ - R-) / (2 sigma)
@@ -237,12 +239,13 @@ class PPOConfig:
                 f"{self.group_size}, n_envs={self.n_envs}"
             )
         if self.estimator == "branch" and (
-            self.n_envs % 2 or self.branch_pairs < 1 or self.branch_sigma <= 0 or self.branch_window < 1
+            self.n_envs % 2 or self.branch_pairs < 1 or self.branch_sigma <= 0 or self.branch_window < 0
         ):
             raise ValueError(
                 f"ppo.estimator='branch' needs an even n_envs (pairs), branch_pairs >= 1, branch_sigma > 0 and "
-                f"branch_window >= 1; got n_envs={self.n_envs}, branch_pairs={self.branch_pairs}, "
-                f"branch_sigma={self.branch_sigma}, branch_window={self.branch_window}"
+                f"branch_window >= 0 (0: to the episode's end); got n_envs={self.n_envs}, "
+                f"branch_pairs={self.branch_pairs}, branch_sigma={self.branch_sigma}, "
+                f"branch_window={self.branch_window}"
             )
         if self.estimator == "branch" and self.branch_max < 2:
             raise ValueError(f"ppo.branch_max={self.branch_max}: expected >= 2 (splits come at steps 1 .. max - 1)")
