@@ -97,7 +97,9 @@ def main() -> None:
     )
     ap.add_argument("--samples", type=int, default=12, help="branch: branch pairs per gradient estimate")
     ap.add_argument("--sigma", type=float, default=0.1, help="branch: the chunk's offset, in normalised action units")
-    ap.add_argument("--window", type=int, default=10, help="branch: chunks each branch runs, the split's included")
+    ap.add_argument(
+        "--window", type=int, default=10, help="branch: chunks each branch runs, the split's included; 0: to the end"
+    )
     ap.add_argument(
         "--branch-max", type=int, default=40, help="branch: the split comes at a control step drawn from [1, this)"
     )
