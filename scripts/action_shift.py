@@ -4,7 +4,7 @@ Compares two policies' executed mean chunks (mean reasoning at full depth, norma
 held-out demonstration frames of one task: the mean shift per action dimension, its mean size, and its spread
 across frames (a spread well under the mean size says the move is a constant offset, not a per-state change).
 
-    python scripts/action_shift.py runs/s0/warmup/policy runs/peg-branch/ppo/policy --task peg
+    python scripts/action_shift.py runs/s0/warmup/policy runs/peg-branch/ppo/policy --task peg [--late-from 160]
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ def held_out_frames(data: str, split: Path, cameras, task: str, n: int, seed: in
     for i in np.random.default_rng(seed).permutation(len(ds)):
         item = ds[int(i)]
         if task.lower() in item["task"].lower():
+            item["step"] = int(i) - int(ds.start[int(i)])  # env step of the frame in its episode
             rows.append(item)
         if len(rows) == n:
             break
@@ -36,6 +37,7 @@ def held_out_frames(data: str, split: Path, cameras, task: str, n: int, seed: in
         raise SystemExit(f"--task {task!r}: no validation frame's instruction contains it")
     obs = {k: torch.stack([torch.as_tensor(r[k]) for r in rows]) for k in rows[0] if k.startswith("observation.")}
     obs["task"] = [r["task"] for r in rows]
+    obs["step"] = torch.tensor([r["step"] for r in rows])
     return obs
 
 
@@ -48,6 +50,9 @@ def main() -> None:
     ap.add_argument("--split", default="runs/s0/split.json", help="the run's split.json (its val episodes are used)")
     ap.add_argument("--frames", type=int, default=256)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--late-from", type=int, default=None, help="also report the shift on frames before and from this env step"
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
     chunks = {}
@@ -55,6 +60,7 @@ def main() -> None:
         policy = AVAPolicy.from_pretrained(getattr(args, name)).eval()
         if name == "before":
             obs = held_out_frames(args.data, Path(args.split), policy.config.cameras, args.task, args.frames, args.seed)
+            step = obs.pop("step")
         chunks[name] = sample_step(policy, obs, policy.max_steps, "mean", "mean").action[
             :, : policy.config.n_action_steps
         ]
@@ -66,6 +72,11 @@ def main() -> None:
         "shift_std_across_frames": shift.mean(1).std(0).tolist(),
         "before_mean_abs_action": chunks["before"].abs().mean((0, 1)).tolist(),
     }
+    if args.late_from is not None:  # does the move reach states a branch estimate never split at?
+        for name, rows in (("early", step < args.late_from), ("late", step >= args.late_from)):
+            out[f"{name}_frames"] = int(rows.sum())
+            if rows.any():
+                out[f"{name}_mean_shift"] = shift[rows].mean((0, 1)).tolist()
     print(json.dumps({k: np.round(v, 3).tolist() if isinstance(v, list) else v for k, v in out.items()}, indent=2))
 
 
