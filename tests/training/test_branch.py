@@ -89,14 +89,15 @@ def test_window_zero_runs_each_pair_until_both_branches_end():
     runner.k = np.array([0, 0])
     runner.ret, runner.disc = np.zeros((2, 2)), np.ones((2, 2))
     runner.done = np.zeros((2, 2), bool)
-    n_exec = np.full((2, 2), 4)
+    n_exec, ones = np.full((2, 2), 4), np.ones((2, 2))
     for _ in range(50):  # five times the default window: an episode that has not ended keeps its pair running
-        assert not runner._account(np.zeros((2, 2)), np.zeros((2, 2), bool), n_exec, gamma=0.9).any()
+        assert not runner._account(np.zeros((2, 2)), np.zeros((2, 2), bool), n_exec, gamma=0.99).any()
     ended = np.array([[True, False], [True, True]])  # pair 0: one branch succeeded, the other runs on
-    assert runner._account(np.ones((2, 2)), ended, n_exec, gamma=0.9).tolist() == [False, True]
+    assert runner._account(ones, ended, n_exec, gamma=0.99).tolist() == [False, True]
+    first = runner.ret[0].copy()
     ended = np.array([[False, True], [False, False]])
-    assert runner._account(np.zeros((2, 2)), ended, n_exec, gamma=0.9).tolist() == [True, True]
-    assert runner.ret[0, 0] == runner.ret[0, 1] > 0  # the later end adds nothing past a zero reward
+    assert runner._account(ones, ended, n_exec, gamma=0.99).tolist() == [True, True]
+    assert runner.ret[0, 0] == first[0] and runner.ret[0, 1] > first[1]  # only the live branch still earns
 
 
 @pytest.mark.sim
