@@ -21,24 +21,24 @@ from avavla.policy import AVAPolicy
 from avavla.training.ppo_rollout import sample_step
 
 
-def held_out_frames(data: str, split: Path, cameras, task: str, n: int, seed: int) -> dict:
-    """n random frames of the split's validation episodes whose instruction contains task, as one batch."""
+def held_out_frames(data: str, split: Path, cameras, task: str, n: int, seed: int) -> tuple[dict, torch.Tensor]:
+    """n random frames of the split's validation episodes whose instruction contains task, as one batch, and
+    (n,) each frame's env step in its episode."""
     val = json.loads(split.read_text())["val"]
     ds = DemoDataset(data, chunk_size=1, cameras=cameras, episodes=val)
-    rows = []
+    rows, steps = [], []
     for i in np.random.default_rng(seed).permutation(len(ds)):
         item = ds[int(i)]
         if task.lower() in item["task"].lower():
-            item["step"] = int(i) - int(ds.start[int(i)])  # env step of the frame in its episode
             rows.append(item)
+            steps.append(int(i) - int(ds.start[int(i)]))
         if len(rows) == n:
             break
     if not rows:
         raise SystemExit(f"--task {task!r}: no validation frame's instruction contains it")
     obs = {k: torch.stack([torch.as_tensor(r[k]) for r in rows]) for k in rows[0] if k.startswith("observation.")}
     obs["task"] = [r["task"] for r in rows]
-    obs["step"] = torch.tensor([r["step"] for r in rows])
-    return obs
+    return obs, torch.tensor(steps)
 
 
 def main() -> None:
@@ -59,8 +59,9 @@ def main() -> None:
     for name in ("before", "after"):
         policy = AVAPolicy.from_pretrained(getattr(args, name)).eval()
         if name == "before":
-            obs = held_out_frames(args.data, Path(args.split), policy.config.cameras, args.task, args.frames, args.seed)
-            step = obs.pop("step")
+            obs, step = held_out_frames(
+                args.data, Path(args.split), policy.config.cameras, args.task, args.frames, args.seed
+            )
         chunks[name] = sample_step(policy, obs, policy.max_steps, "mean", "mean").action[
             :, : policy.config.n_action_steps
         ]

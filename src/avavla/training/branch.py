@@ -11,10 +11,10 @@ with window 0 to the episode's end (success or the step limit). The return gap i
 
     (R+ - R-) / (2 sigma) * eps  ~  grad_mu Q_window(s, mu)      (a central difference along eps)
 
-where Q_window is the window's return below (the episode's with window 0), at states drawn uniformly over the
-split decisions (not weighted by how often the policy visits them); backpropagating it through
-mu(s; theta) gives a gradient of it for every trained weight (the
-reasoning runs at its mean, so the reasoning policy, transition and encoder get it through mu).
+where Q_window is the window's return below (the episode's with window 0), at states drawn uniformly over
+the split decisions (not weighted by how often the policy visits them); backpropagating it through
+mu(s; theta) gives a gradient of it for every trained weight (the reasoning runs at its mean, so the
+reasoning policy, transition and encoder get it through mu).
 The rollouts are the evaluated policy itself: nothing is learnt about a noisier one.
 
 Returns are Stage 3's task reward over the window (success_reward on success, with potential-based
@@ -185,7 +185,7 @@ class BranchRunner:
         self.disc *= np.where(live, gamma**n_exec, 1.0)
         self.done |= live & ended
         self.k[split] += 1
-        return split & (self.done.all(1) | ((self.k >= self.window) if self.window else False))
+        return split & (self.done.all(1) | ((self.window > 0) & (self.k >= self.window)))
 
     def _batch(self, samples: list[_Sample]) -> BranchBatch:
         rows = {k: [s.obs[k] for s in samples] for k in samples[0].obs}
