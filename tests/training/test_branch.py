@@ -163,7 +163,8 @@ def test_branch_estimator_settings_are_validated():
 
 
 @pytest.mark.sim
-def test_stage3_with_the_branch_estimator_trains_an_l1_head_and_logs_its_figures(tmp_path):
+@pytest.mark.parametrize("trained", ["all", "action_head"])
+def test_stage3_with_the_branch_estimator_trains_an_l1_head_and_logs_its_figures(tmp_path, trained):
     from avavla.training.ppo import run_ppo
     from avavla.training.run import JsonlLogger, StageRun
 
@@ -179,8 +180,10 @@ def test_stage3_with_the_branch_estimator_trains_an_l1_head_and_logs_its_figures
         branch_max=3,
         max_episode_steps=40,
         potential_shaping=True,
+        trained=trained,
     )
     head = policy.model.action_head.trunk[-1].weight.detach().clone()
+    others = {n: p.detach().clone() for n, p in policy.model.named_parameters() if not n.startswith("action_head.")}
     gate = {k: v.clone() for k, v in policy.model.exit_gate.state_dict().items()}
     run = StageRun(stage="ppo", root=tmp_path, logger=JsonlLogger(tmp_path / "log.jsonl", True), show_progress=False)
     metrics = run_ppo(policy, cfg, run, ["reach-v3"], async_envs=False)
@@ -193,3 +196,9 @@ def test_stage3_with_the_branch_estimator_trains_an_l1_head_and_logs_its_figures
     assert not torch.equal(head, policy.model.action_head.trunk[-1].weight)  # one optimiser step per iteration
     for k, v in policy.model.exit_gate.state_dict().items():
         torch.testing.assert_close(v, gate[k])  # Stage 4 calibrates the gate
+    moved = {n for n, p in policy.model.named_parameters() if n in others and not torch.equal(p, others[n])}
+    if trained == "action_head":  # ppo.trained froze the rest for the stage, and gave it back afterwards
+        assert not moved
+    else:
+        assert any(n.startswith("encoder.") for n in moved) and not any(n.startswith("exit_gate.") for n in moved)
+    assert all(p.requires_grad for p in policy.parameters())

@@ -11,9 +11,9 @@ import torch
 import avavla.training.ppo as ppo_module
 from avavla.config import AVAConfig
 from avavla.policy import AVAPolicy
-from avavla.training.config import PPOConfig, TrainConfig
+from avavla.training.config import TRAINED_MODULES, PPOConfig, TrainConfig
 from avavla.training.gae import gae
-from avavla.training.ppo import PPOLoss, make_optimizers, ppo_update, run_ppo
+from avavla.training.ppo import PPOLoss, make_optimizers, ppo_update, run_ppo, untrained_modules
 from avavla.training.ppo_rollout import Rollout, reasoning_rewards, sample_step
 from avavla.training.run import JsonlLogger, StageRun, frozen
 from avavla.utils.fake import fake_obs
@@ -347,6 +347,41 @@ def test_critic_only_update_leaves_the_policy_alone():
     ppo_update(PPOLoss(policy, cfg), optimizers, params, rollout, cfg, critic_only=True)
     moved = {n for n, p in policy.named_parameters() if not torch.equal(p, before[n])}
     assert moved and all(n.startswith("model.critic.") for n in moved)
+
+
+@pytest.mark.parametrize("trained", ["action_head", "reasoning"])
+def test_trained_modules_alone_move_in_an_update(trained):
+    policy = tiny_policy()
+    cfg = PPOConfig(reasoning_steps=2, minibatch_size=4, epochs=1, trained=trained, rollout_actions="sample")
+    rollout, _ = bandit_rollout(policy, policy_obs(policy.config, 4), cfg)
+    before = {n: p.detach().clone() for n, p in policy.model.named_parameters()}
+    with frozen(*untrained_modules(policy, cfg)):
+        optimizers, params = make_optimizers(policy, cfg)
+        policy.train()
+        ppo_update(PPOLoss(policy, cfg), optimizers, params, rollout, cfg)
+    moved = {n.split(".")[0] for n, p in policy.model.named_parameters() if not torch.equal(p, before[n])}
+    assert moved == {*TRAINED_MODULES[trained], "critic"}
+
+
+def test_sgd_moves_each_weight_by_lr_times_its_gradient_on_the_first_step():
+    policy = tiny_policy()
+    cfg = PPOConfig(optimizer="sgd", lr_policy=0.1)
+    optimizers, params = make_optimizers(policy, cfg)
+    weight = policy.model.action_head.trunk[-1].weight
+    before = weight.detach().clone()
+    (weight * torch.arange(weight.numel()).reshape(weight.shape)).sum().backward()  # grad = 0, 1, 2, ...
+    optimizers["policy_optimizer"].step()
+    # Adam would move each weight by ~lr whatever its gradient; SGD by lr x gradient (0 where it is 0)
+    torch.testing.assert_close(
+        before - weight.detach(), 0.1 * torch.arange(weight.numel()).reshape(weight.shape).float()
+    )
+    with pytest.raises(ValueError, match="ppo.optimizer"):
+        PPOConfig(optimizer="lion")
+    with pytest.raises(ValueError, match="ppo.trained"):
+        PPOConfig(trained="head")
+    with pytest.raises(ValueError, match="rollout_actions=sample"):
+        PPOConfig(trained="action_head")  # mean actions: the head takes no PPO decision
+    PPOConfig(trained="action_head", estimator="branch", n_envs=4)  # the branch estimate trains it through mu
 
 
 def test_l1_head_is_refused_with_a_fix(tmp_path):

@@ -86,6 +86,14 @@ class SupervisedConfig:
             )
 
 
+# ppo.trained -> the AVAModel modules Stage 3 updates besides the critic
+TRAINED_MODULES = {
+    "all": ("encoder", "init", "reasoning_policy", "transition", "action_head"),
+    "action_head": ("action_head",),
+    "reasoning": ("init", "reasoning_policy", "transition"),
+}
+
+
 @dataclass
 class PPOConfig:
     """Stage 3: joint PPO on task reward with entropy and smoothness terms (paper Table: PPO)."""
@@ -180,6 +188,14 @@ class PPOConfig:
     # "branch": "rank" weighs each pair's direction by its slope's sign x rank (the only form with measurable
     # signal, docs/results.md); "raw" by (R+ - R-) / (2 sigma)
     branch_slopes: str = "rank"
+    # the modules Stage 3 updates (the critic always trains, the exit gate never): "all" (the paper's joint
+    # fine-tuning), "action_head" alone, or "reasoning" (init, reasoning policy, transition: the latent
+    # reasoning alone, the action head and encoder frozen). The branch estimate's signal sits in the action head
+    # (docs/results.md), while an update of every weight moves the encoder by as much as the head
+    trained: str = "all"
+    # the policy optimiser: "adam" (CleanRL's, eps 1e-5) moves each weight by ~lr whatever its gradient's
+    # size, noise included; "sgd" (momentum 0.9) moves it in proportion to its gradient
+    optimizer: str = "adam"
     max_episode_steps: int = 500  # env step limit during rollouts (the evaluation protocol's horizon)
     log_every: int = 1  # iterations between log.jsonl lines
     ckpt_every: int = 5  # iterations between resumable checkpoints
@@ -249,6 +265,12 @@ class PPOConfig:
             )
         if self.estimator == "branch" and self.branch_max < 2:
             raise ValueError(f"ppo.branch_max={self.branch_max}: expected >= 2 (splits come at steps 1 .. max - 1)")
+        if self.trained == "action_head" and self.estimator == "ppo" and self.rollout_actions == "mean":
+            raise ValueError(
+                "ppo.trained=action_head with rollout_actions=mean leaves PPO no decision that the action head "
+                "takes (only the reasoning's u are sampled); add --set ppo.rollout_actions=sample, or use "
+                "--set ppo.estimator=branch"
+            )
         if self.estimator == "branch" and self.self_imitation_steps:
             raise ValueError("ppo.self_imitation_steps needs grouped PPO rollouts, not ppo.estimator='branch'")
         for name, options in (
@@ -258,6 +280,8 @@ class PPOConfig:
             ("advantage", ("gae", "grouped")),
             ("estimator", ("ppo", "branch")),
             ("branch_slopes", ("raw", "rank")),
+            ("trained", tuple(TRAINED_MODULES)),
+            ("optimizer", ("adam", "sgd")),
         ):
             if getattr(self, name) not in options:
                 lookup(f"ppo.{name}", getattr(self, name), dict.fromkeys(options))

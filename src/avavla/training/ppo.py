@@ -25,7 +25,7 @@ from torch import nn
 from avavla.policy import AVAPolicy
 from avavla.policy.inputs import check_observation
 from avavla.training.branch import BranchRunner, branch_iteration
-from avavla.training.config import PPOConfig
+from avavla.training.config import TRAINED_MODULES, PPOConfig
 from avavla.training.ppo_rollout import Decisions, EnvRunner, Rollout, unroll_decisions
 from avavla.training.run import StageRun, clip_and_step, frozen
 from avavla.training.self_imitation import SuccessReplay
@@ -131,7 +131,7 @@ class PPOLoss(nn.Module):
 
 # ---------------------------------------------------------------------------- the update
 def make_optimizers(policy: AVAPolicy, cfg: PPOConfig) -> tuple[dict, dict]:
-    """({name: optimiser}, {name: params}): the policy at lr_policy, the critic at lr_critic.
+    """({name: optimiser}, {name: params}): the policy at lr_policy (ppo.optimizer), the critic at lr_critic (Adam).
 
     Call with the exit gate frozen: parameters without requires_grad are left out.
     """
@@ -139,8 +139,18 @@ def make_optimizers(policy: AVAPolicy, cfg: PPOConfig) -> tuple[dict, dict]:
     ids = {id(p) for p in critic}
     rest = [p for p in policy.parameters() if p.requires_grad and id(p) not in ids]
     params = {"policy_optimizer": rest, "critic_optimizer": critic}
-    lrs = {"policy_optimizer": cfg.lr_policy, "critic_optimizer": cfg.lr_critic}
-    return {k: torch.optim.Adam(v, lr=lrs[k], eps=1e-5) for k, v in params.items()}, params  # eps as CleanRL
+    optimizers: dict = {"critic_optimizer": torch.optim.Adam(critic, lr=cfg.lr_critic, eps=1e-5)}  # eps as CleanRL
+    if cfg.optimizer == "sgd":
+        optimizers["policy_optimizer"] = torch.optim.SGD(rest, lr=cfg.lr_policy, momentum=0.9)
+    else:
+        optimizers["policy_optimizer"] = torch.optim.Adam(rest, lr=cfg.lr_policy, eps=1e-5)
+    return optimizers, params
+
+
+def untrained_modules(policy: AVAPolicy, cfg: PPOConfig) -> list[nn.Module]:
+    """The policy's modules that ppo.trained leaves out of Stage 3 (the critic always trains)."""
+    keep = {*TRAINED_MODULES[cfg.trained], "critic"}
+    return [m for name, m in policy.model.named_children() if name not in keep]
 
 
 def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
@@ -381,8 +391,8 @@ def run_ppo(
     status = run.status()
     if status and status["done"]:
         return dict(status.get("metrics", {}))
-    # g_omega is calibrated in Stage 4, not trained here
-    with frozen(policy.model.exit_gate), torch_threads(cfg.torch_threads):
+    # g_omega is calibrated in Stage 4, not trained here; ppo.trained may leave out more
+    with frozen(policy.model.exit_gate, *untrained_modules(policy, cfg)), torch_threads(cfg.torch_threads):
         optimizers, params = make_optimizers(policy, cfg)
         ema = EMA(params["policy_optimizer"], cfg.ema_decay)
         objects = {**optimizers, "ema": ema} if ema.enabled else optimizers
