@@ -49,6 +49,27 @@ def test_cli_prints_pooled_rates_and_paired_difference(tmp_path, capsys):
     assert (tmp_path / "t.md").read_text().startswith("| policy")
 
 
+def test_lengths_give_median_steps_to_success_and_the_paired_change_where_both_succeed(tmp_path, capsys):
+    def write(folder, ok, steps):
+        folder.mkdir()
+        seeds = list(range(10_000, 10_000 + len(ok)))
+        metrics = {"successes": ok, "seeds": seeds, "episode_lengths": steps}
+        (folder / "eval_info.json").write_text(json.dumps({"per_task": {"peg-insert-side-v3": metrics}}))
+        return str(folder)
+
+    a = write(tmp_path / "a", [1, 1, 1, 0], [200, 100, 300, 500])
+    b = write(tmp_path / "b", [1, 0, 1, 1], [150, 500, 250, 400])  # faster where both succeed, one success traded
+    assert cli_main([f"bc={a}", f"rl={b}", "--lengths"]) == 0
+    out = capsys.readouterr().out
+    assert "steps to success (median)" in out
+    assert "| bc | 4 | 75.0" in out and " | 200 | - |" in out
+    # both succeed on the first and third episodes: 150 - 200 and 250 - 300
+    assert " | 250 | -50.0 (-50.0 to -50.0), 2 ep. |" in out
+    old_file = write_eval(tmp_path / "old", {"peg-insert-side-v3": [1, 1, 1, 0]})  # no episode_lengths
+    assert cli_main([f"bc={old_file}", f"rl={b}", "--lengths"]) == 0
+    assert "| - | - |" in capsys.readouterr().out
+
+
 def test_cli_refuses_unpaired_rows(tmp_path, capsys):
     a = write_eval(tmp_path / "a", {"reach-v3": [0] * 10})
     b = write_eval(tmp_path / "b", {"reach-v3": [1] * 5})

@@ -16,6 +16,9 @@ unweighted mean over groups that published MT50 tables report (easy / medium / h
 `--tasks` keeps only the named tasks' episodes of every folder, so a single-task evaluation pairs with
 the same task inside a suite evaluation; a folder that loses tasks shows "-" for reasoning and latency,
 which its eval_info.json reports over all its tasks.
+`--lengths` adds how fast rows succeed: the median env steps of a row's successful episodes, and against the
+baseline the paired mean difference in steps over the episodes that both succeed (bootstrap 95%). A
+discounted return pays speed as well as success, so an RL row can trade one for the other.
 """
 
 from __future__ import annotations
@@ -44,6 +47,7 @@ class Run:
     path: Path
     episodes: dict[tuple[str, int], int]
     reasoning: dict | None = None  # eval_info's "ava": mean_reasoning_steps, control_steps, latency_ms, ...
+    lengths: dict[tuple[str, int], int] | None = None  # env steps per episode (None: the file has none)
 
     @property
     def rate(self) -> float:
@@ -56,16 +60,24 @@ def load_run(folder: str | Path) -> Run:
         raise ValueError(f"{folder}: no eval_info.json (expected the --out folder of `avavla eval`)")
     try:
         info = json.loads(path.read_text())
+        metrics = task_metrics(info)
         episodes = {
             (task, int(s)): int(bool(ok))
-            for task, res in task_metrics(info).items()
+            for task, res in metrics.items()
             for s, ok in zip(res["seeds"], res["successes"], strict=True)
         }
+        lengths = None
+        if all("episode_lengths" in res for res in metrics.values()):
+            lengths = {
+                (task, int(s)): int(n)
+                for task, res in metrics.items()
+                for s, n in zip(res["seeds"], res["episode_lengths"], strict=True)
+            }
     except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{path}: not an eval_info.json written by `avavla eval` ({exc})") from None
     if not episodes:
         raise ValueError(f"{path}: holds no episodes")
-    return Run(path, episodes, reasoning_report(info))
+    return Run(path, episodes, reasoning_report(info), lengths)
 
 
 def only_tasks(run: Run, tasks: set[str]) -> Run:
@@ -74,7 +86,30 @@ def only_tasks(run: Run, tasks: set[str]) -> Run:
     if not kept:
         held = sorted({t for t, _ in run.episodes})
         raise ValueError(f"{run.path} holds no episodes of --tasks {sorted(tasks)} (it holds {held})")
-    return Run(run.path, kept, run.reasoning if len(kept) == len(run.episodes) else None)
+    lengths = None if run.lengths is None else {key: run.lengths[key] for key in kept}
+    return Run(run.path, kept, run.reasoning if len(kept) == len(run.episodes) else None, lengths)
+
+
+def length_cells(base: list[Run], runs: list[Run], first: bool) -> list[str]:
+    """[median steps of the row's successes, paired mean steps vs the baseline where both succeed]."""
+    if any(r.lengths is None for r in base + runs):
+        return ["-", "-"]
+    won = [r.lengths[k] for r in runs for k, ok in r.episodes.items() if ok]
+    median = f"{np.median(won):.0f}" if won else "-"
+    if first:
+        return [median, "-"]
+    both = [
+        (ra.lengths[k], rb.lengths[k])
+        for ra, rb in zip(base, runs)
+        for k in ra.episodes
+        if ra.episodes[k] and rb.episodes.get(k)
+    ]
+    if not both:
+        return [median, "-"]
+    d = np.array([b - a for a, b in both], np.float64)
+    means = d[np.random.default_rng(0).integers(0, len(d), size=(10_000, len(d)))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return [median, f"{d.mean():+.1f} ({lo:+.1f} to {hi:+.1f}), {len(d)} ep."]
 
 
 def reasoning_cells(runs: list[Run]) -> list[str]:
@@ -152,13 +187,15 @@ def columns(rows: list[tuple[str, list[Run]]], by: str) -> dict[str, set[str]]:
     return {g: {t for t in tasks if groups[t] == g} for g in GROUPS if g in groups.values()}
 
 
-def table(rows: list[tuple[str, list[Run]]], by: str = "task") -> str:
+def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = False) -> str:
     cols = columns(rows, by)
     names = list(cols) + (["mean of groups"] if by == "group" else [])
     head = ["policy", "episodes", "success (95% Wilson)", "over seeds (95% t)", f"vs {rows[0][0]} (paired 95%)"]
     reasons = any(r.reasoning for _, runs in rows for r in runs)
     if reasons:
         head += ["reasoning / step", "ms / call (p50, in the eval loop)"]
+    if lengths:
+        head += ["steps to success (median)", f"steps vs {rows[0][0]} where both succeed (paired 95%)"]
     lines = ["| " + " | ".join(head + names) + " |", "|" + " --- |" * (len(head) + len(names))]
     for i, (label, runs) in enumerate(rows):
         ok = [v for r in runs for v in r.episodes.values()]
@@ -176,6 +213,10 @@ def table(rows: list[tuple[str, list[Run]]], by: str = "task") -> str:
         digits = 1 if by == "group" else 0
         per_task = ["-" if x is None else f"{x:.{digits}f}" for x in rates]
         extra = reasoning_cells(runs) if reasons else []
+        if lengths:
+            if i:
+                paired_arrays(rows[0][1], runs)  # the same refusal as the success column's
+            extra += length_cells(rows[0][1], runs, first=not i)
         lines.append(
             f"| {label} | {len(ok)} | {100 * np.mean(ok):.1f} ({lo:.1f}-{hi:.1f}) | {seeds} | {diff} | "
             + " | ".join(extra + per_task)
@@ -199,6 +240,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--tasks",
         help="comma-separated task names: compare only their episodes (e.g. one task of a suite evaluation)",
     )
+    p.add_argument(
+        "--lengths",
+        action="store_true",
+        help="add the median steps to success and the paired step difference where both rows succeed",
+    )
     p.add_argument("--out", help="also write the markdown table to this file")
     return p
 
@@ -217,7 +263,7 @@ def cli_main(argv: list[str]) -> int:
                     f"--tasks names {sorted(tasks - held)}, which no folder holds (they hold {sorted(held)})"
                 )
             rows = [(label, [only_tasks(r, tasks) for r in runs]) for label, runs in rows]
-        text = table(rows, args.by)
+        text = table(rows, args.by, args.lengths)
     except ValueError as exc:
         print(f"avavla compare: {exc}", file=sys.stderr)
         return 2
