@@ -30,7 +30,7 @@ from avavla.policy import AVAPolicy
 from avavla.training.branch import BranchBatch, branch_iteration
 from avavla.training.config import TrainConfig
 from avavla.training.pipeline import split_datasets
-from avavla.training.ppo import PPOLoss, _cycle, make_optimizers, untrained_modules
+from avavla.training.ppo import PPOLoss, make_optimizers, untrained_modules
 from avavla.training.run import JsonlLogger, StageRun, frozen
 from avavla.training.supervised import EMA, batches, frame_weights
 
@@ -90,7 +90,7 @@ def main(argv: list[str]) -> int:
     train_ds, _ = split_datasets(cfg, json.loads((args.run / "split.json").read_text()))
     args.out.mkdir(parents=True, exist_ok=True)
     run = StageRun(stage="noise", root=args.out, logger=JsonlLogger(args.out / "log.jsonl", True), seed=args.seed)
-    demos = _cycle(batches(train_ds, cfg.bc.batch_size, run, weights=frame_weights(train_ds, cfg.data.sampling)))
+    demos = batches(train_ds, cfg.bc.batch_size, run, weights=frame_weights(train_ds, cfg.data.sampling))  # endless
     shape = (policy.config.n_action_steps, policy.config.action_dim)
     envs = DemoBranches(train_ds, args.task, args.seed, shape, args.returns)
     torch.manual_seed(args.seed)

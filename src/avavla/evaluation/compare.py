@@ -213,9 +213,7 @@ def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = F
         digits = 1 if by == "group" else 0
         per_task = ["-" if x is None else f"{x:.{digits}f}" for x in rates]
         extra = reasoning_cells(runs) if reasons else []
-        if lengths:
-            if i:
-                paired_arrays(rows[0][1], runs)  # the same refusal as the success column's
+        if lengths:  # rows that do not pair with the baseline were refused by the success column above
             extra += length_cells(rows[0][1], runs, first=not i)
         lines.append(
             f"| {label} | {len(ok)} | {100 * np.mean(ok):.1f} ({lo:.1f}-{hi:.1f}) | {seeds} | {diff} | "
