@@ -202,3 +202,52 @@ def test_stage3_with_the_branch_estimator_trains_an_l1_head_and_logs_its_figures
     else:
         assert any(n.startswith("encoder.") for n in moved) and not any(n.startswith("exit_gate.") for n in moved)
     assert all(p.requires_grad for p in policy.parameters())
+
+
+class QuadraticEnvs:
+    """Stands in for EnvRunner inside BranchRunner: every env sees one fixed observation, and a chunk earns
+    -||a - 0.3||^2 over its normalised actions, so each pair's exact directional derivative is known."""
+
+    def __init__(self, policy, tasks, cfg, seed, async_=True, first_episode=0, group_size=1):
+        self.policy, self.N = policy, cfg.n_envs
+        self.obs = {k: torch.as_tensor(v) for k, v in fake_obs(policy.config, 1).items() if k != "task"}
+
+    def fresh_seeds(self, n):
+        return list(range(n))
+
+    def reset_envs(self, mask, seeds):
+        pass
+
+    def policy_obs(self):
+        obs = {k: v.expand(self.N, *v.shape[1:]).clone() for k, v in self.obs.items()}
+        obs["task"] = ["reach-v3"] * self.N
+        return obs
+
+    def execute(self, chunk):
+        a = self.policy.normalizer.action(torch.as_tensor(chunk, dtype=torch.float32))
+        reward = -(a - 0.3).pow(2).sum((1, 2)).double().numpy()
+        return reward, np.zeros(self.N, bool), np.full(self.N, chunk.shape[1]), []
+
+    def close(self):
+        pass
+
+
+def test_a_pairs_plus_branch_is_the_env_that_ran_mean_plus_sigma_eps(monkeypatch):
+    # the whole path from the split to the slope, through the runner's env order: the slope must equal the exact
+    # derivative of the return along eps at the mean chunk, sign included, so training climbs the return
+    import avavla.training.branch as branch_module
+    from avavla.training.branch import mean_chunk
+
+    monkeypatch.setattr(branch_module, "EnvRunner", QuadraticEnvs)
+    train = TrainConfig.preset_config("tiny")
+    cfg = dataclasses.replace(train.ppo, n_envs=6, gamma=1.0)
+    policy = AVAPolicy(train.model).eval()
+    sigma = 0.05
+    runner = BranchRunner(policy, ["reach-v3"], cfg, seed=0, sigma=sigma, window=1, branch_max=3, async_=False)
+    batch = runner.collect(policy, 9)
+    mu = mean_chunk(policy, batch.obs, cfg.reasoning_steps or policy.max_steps).detach().double()  # as it ran
+    assert mu.abs().max() < 1 - 4 * sigma  # no action clipped: the central difference is exact for a quadratic
+    slope = branch_slopes(batch.r_plus, batch.r_minus, sigma)
+    exact = (batch.eps.double() * -2 * (mu - 0.3)).sum((1, 2))  # eps . grad R(mu)
+    torch.testing.assert_close(slope, exact, atol=1e-3, rtol=1e-3)
+    assert (slope > 0).any() and (slope < 0).any()  # both signs occur: a swapped pair would fail above
