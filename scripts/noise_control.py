@@ -40,12 +40,14 @@ class DemoBranches:
 
     def __init__(self, ds, task: str, seed: int, action_shape: tuple[int, int], returns: str = "random"):
         self.ds, self.task, self.shape, self.returns = ds, task, action_shape, returns
+        if not any(task.lower() in name.lower() for name in ds.tasks):  # frames() would draw forever
+            raise SystemExit(f"--task {task!r}: no training task's instruction contains it")
         self.rng = np.random.default_rng(seed)
         self.env_steps = self.mismatches = 0  # no env: what branch_iteration reads
 
     def frames(self, n: int) -> dict:
         rows = []
-        while len(rows) < n:
+        while len(rows) < n:  # uniform over the task's frames
             item = self.ds[int(self.rng.integers(len(self.ds)))]
             if self.task.lower() in item["task"].lower():
                 rows.append(item)

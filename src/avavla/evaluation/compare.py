@@ -106,10 +106,8 @@ def length_cells(base: list[Run], runs: list[Run], first: bool) -> list[str]:
     ]
     if not both:
         return [median, "-"]
-    d = np.array([b - a for a, b in both], np.float64)
-    means = d[np.random.default_rng(0).integers(0, len(d), size=(10_000, len(d)))].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return [median, f"{d.mean():+.1f} ({lo:+.1f} to {hi:+.1f}), {len(d)} ep."]
+    mean, lo, hi = bootstrap_mean(np.array([b - a for a, b in both]))
+    return [median, f"{mean:+.1f} ({lo:+.1f} to {hi:+.1f}), {len(both)} ep."]
 
 
 def reasoning_cells(runs: list[Run]) -> list[str]:
@@ -133,13 +131,18 @@ def t_interval(values: list[float], low: float = 0.0, high: float = 100.0) -> tu
     return max(low, m - half), min(high, m + half)
 
 
+def bootstrap_mean(d: np.ndarray, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
+    """Mean of d with a 95% bootstrap interval over its entries (episode pairs)."""
+    d = np.asarray(d, np.float64)
+    means = d[np.random.default_rng(seed).integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(d.mean()), float(lo), float(hi)
+
+
 def paired_diff(a: np.ndarray, b: np.ndarray, n_boot: int = 10_000, seed: int = 0) -> tuple[float, float, float]:
     """Mean of b - a in points with a 95% bootstrap interval over episode pairs."""
-    d = (b - a).astype(np.float64)
-    rng = np.random.default_rng(seed)
-    means = d[rng.integers(0, len(d), size=(n_boot, len(d)))].mean(axis=1)
-    lo, hi = np.percentile(means, [2.5, 97.5])
-    return 100 * float(d.mean()), 100 * float(lo), 100 * float(hi)
+    mean, lo, hi = bootstrap_mean(b - a, n_boot, seed)
+    return 100 * mean, 100 * lo, 100 * hi
 
 
 def paired_arrays(base: list[Run], row: list[Run]) -> tuple[np.ndarray, np.ndarray]:
