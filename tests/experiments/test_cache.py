@@ -5,7 +5,7 @@ import json
 
 import pytest
 
-from avavla.experiments.cache import Cache, digest, replace_fields, stage_keys
+from avavla.experiments.cache import Cache, config_delta, digest, replace_fields, stage_keys
 from avavla.training.config import STAGES, TrainConfig
 
 DATA = {"collect": {"suite": "reach-v3", "episodes_per_task": 2}}
@@ -33,6 +33,44 @@ def test_stage_keys_follow_seed_and_data_but_not_paths():
     assert all(a != b for a, b in zip(full, keys(base, data={"collect": {"suite": "push-v3"}})))
     moved = replace_fields(base, {"out_dir": "elsewhere", "data.root": "/other/copy", "data.num_workers": 2})
     assert keys(moved) == full
+
+
+@dataclasses.dataclass
+class _Section:
+    lr: float = 1e-3
+    cameras: tuple = ("corner",)
+
+
+@dataclasses.dataclass
+class _SectionWithNewField(_Section):
+    clip: float = 0.2  # a field added later, whose default keeps the old behaviour
+
+
+@dataclasses.dataclass
+class _Config:
+    section: _Section = dataclasses.field(default_factory=lambda: _Section(lr=3e-4))
+    seed: int = 0
+
+
+def test_config_delta_keeps_only_what_differs_from_the_field_defaults():
+    assert config_delta(_Config()) == {}  # the factory's lr 3e-4 is the default, not the class's 1e-3
+    assert config_delta(_Config(_Section(lr=1e-3), seed=2)) == {"section": {"lr": 1e-3}, "seed": 2}
+    assert config_delta(_Config(_Section(lr=3e-4, cameras=["corner"]))) == {}  # a tuple saved as a list
+    # a field added with a default: an old config's delta is unchanged, a changed value shows
+    assert config_delta(_SectionWithNewField(lr=0.1)) == config_delta(_Section(lr=0.1)) == {"lr": 0.1}
+    assert config_delta(_SectionWithNewField(clip=0.3)) == {"clip": 0.3}
+    # a section of another type than its default names its type, even at that type's defaults
+    assert config_delta(_Config(_SectionWithNewField(lr=3e-4))) == {
+        "section": {"__type__": "_SectionWithNewField", "lr": 3e-4}
+    }
+
+
+def test_stage_keys_ignore_fields_at_their_defaults():
+    base = TrainConfig.preset_config("tiny")
+    full = keys(base)
+    same = replace_fields(base, {"ppo.optimizer": "adam", "model.cameras": list(base.model.cameras)})
+    assert keys(same) == full  # set to its default, or a tuple given as a list: the same checkpoints
+    assert keys(base.with_policy("cot")) != full  # another model class at equal shared fields: another policy
 
 
 def test_replace_fields_is_nested_and_validated():

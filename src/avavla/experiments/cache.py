@@ -6,7 +6,9 @@
     <cache>/cells/<kind>/<key>/  one finished measurement: key.json (what it is), its files, and
                                  result.json, written last and atomically: present = done
 
-A checkpoint's key hashes the training config (minus paths), the data's identity and the seed, one
+A checkpoint's key hashes the training config (minus paths, and only the fields that differ from their
+defaults: a field added later with a default that keeps the old behaviour keeps the old keys; bump
+CACHE_VERSION when a changed default changes what a config trains), the data's identity and the seed, one
 stage at a time: the key of stage s covers the config sections of the stages up to s only, so two
 recipes that differ from Stage 3 on (full AVA-VLA, w/o smoothness in PPO) share their BC and warmup
 checkpoints, whichever experiment trained them first. A new key's folder starts as hard links to the
@@ -33,6 +35,7 @@ from avavla.training.run import STATE_JSON
 from avavla.utils.io import atomic_write_text
 
 RESULT_JSON, KEY_JSON = "result.json", "key.json"
+CACHE_VERSION = 2  # in every checkpoint key: bump it when a default changes what a config trains
 SKIPPED = "skipped: the previous stage's checkpoint is kept"
 
 
@@ -62,16 +65,49 @@ def replace_fields(obj, values: dict):
     return dataclasses.replace(obj, **changes, **flat)
 
 
+def _canonical(value) -> str:
+    """A value as canonical JSON, so that a tuple and the list it was saved as compare equal."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        value = dataclasses.asdict(value)
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def config_delta(obj, default=None) -> dict:
+    """The fields of a config dataclass that differ from `default` (by default its class's defaults), nested
+    sections compared with their own field defaults (TrainConfig.warmup with its factory's SupervisedConfig),
+    as a JSON-able dict. A section of another type than its default (a CoTConfig model) records its type's
+    name and is compared with its class's defaults."""
+    if default is None:
+        try:
+            default = type(obj)()
+        except TypeError:  # a class with required fields: every field counts
+            default = None
+    out: dict = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        base = getattr(default, f.name) if default is not None else dataclasses.MISSING
+        if dataclasses.is_dataclass(value):
+            if type(base) is type(value):
+                sub = config_delta(value, base)
+            else:
+                sub = {"__type__": type(value).__name__, **config_delta(value)}
+            if sub:
+                out[f.name] = sub
+        elif base is dataclasses.MISSING or _canonical(value) != _canonical(base):
+            out[f.name] = json.loads(_canonical(value))
+    return out
+
+
 def stage_keys(cfg: TrainConfig, data_id: dict, stages: tuple[str, ...], skip: tuple[str, ...] = ()) -> list[str]:
     """One key per stage: the config without paths and stage sections, the data identity, and the
     sections of the stages up to this one (a skipped stage counts as skipped)."""
-    d = dataclasses.asdict(cfg)
+    d = config_delta(cfg)
     d.pop("out_dir", None)
-    d["data"] = {k: v for k, v in d["data"].items() if k not in ("root", "num_workers")}
-    chain = {k: v for k, v in d.items() if k not in STAGES} | {"data_identity": data_id}
+    d["data"] = {k: v for k, v in d.get("data", {}).items() if k not in ("root", "num_workers")}
+    chain = {k: v for k, v in d.items() if k not in STAGES} | {"data_identity": data_id, "version": CACHE_VERSION}
     keys = []
     for stage in stages:
-        chain[stage] = SKIPPED if stage in skip else d[stage]
+        chain[stage] = SKIPPED if stage in skip else d.get(stage, {})
         keys.append(digest(chain))
     return keys
 
