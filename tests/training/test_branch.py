@@ -51,8 +51,19 @@ def test_rank_slopes_keep_signs_and_order_and_bound_the_tails():
     rank = branch_slopes(r_plus, r_minus, 0.1, "rank")
     assert torch.equal(rank.sign(), raw.sign()) and rank.abs().max() == 1.0  # the success pair: rank 4 of 4
     assert rank[0] / rank[1].abs() == 4.0 / 3.0  # not 50: the tail no longer outweighs the rest
+    assert rank[2] == -rank[3] == -1.5 / 4  # equal sizes (0.05) share the average of ranks 1 and 2
     with pytest.raises(ValueError, match="expected one of"):
         branch_slopes(r_plus, r_minus, 0.1, "ranks")
+
+
+def test_rank_slopes_weigh_equal_flips_alike_and_keep_zero_gaps_at_zero():
+    # success-only returns: three flips (one branch succeeds), five pairs that agree
+    r_plus = torch.tensor([1.0, 0.0, 0.0, 1.0, 1.0, 0.0, 1.0, 0.0])
+    r_minus = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 1.0, 0.0])
+    rank = branch_slopes(r_plus, r_minus, 0.1, "rank")
+    flips = torch.tensor([0, 2, 4])
+    torch.testing.assert_close(rank[flips], torch.tensor([7.0, -7.0, 7.0], dtype=torch.float64) / 8)  # ranks 6-8
+    assert rank[[1, 3, 5, 6, 7]].abs().max() == 0.0
 
 
 def test_branch_runner_refuses_odd_env_counts_and_policies_with_history():

@@ -48,14 +48,18 @@ def branch_slopes(r_plus: torch.Tensor, r_minus: torch.Tensor, sigma: float, tra
     "raw": (R+ - R-) / (2 sigma), the directional derivative along eps; a pair where one branch succeeds
     and the other does not outweighs the rest by orders of magnitude. "rank": its sign times the rank of
     its size in the batch over B (in (0, 1]), ES's fitness shaping (Salimans et al. 2017) in antithetic form:
-    robust to those tails, at the cost of the slopes' scale."""
+    robust to those tails, at the cost of the slopes' scale. Equal sizes share their average rank (two flips,
+    pairs where one branch succeeds and the other fails, weigh the same), and a zero gap stays 0."""
     if transform not in SLOPE_TRANSFORMS:
         raise ValueError(f"transform={transform!r}: expected one of {SLOPE_TRANSFORMS}")
     slope = (r_plus - r_minus).double() / (2.0 * sigma)
     if transform == "raw":
         return slope
+    size, order = slope.abs().sort()
+    _, tie, count = torch.unique_consecutive(size, return_inverse=True, return_counts=True)
+    last = count.cumsum(0).to(slope.dtype)  # 1-based position of each run of equal sizes' last member
     ranks = torch.empty_like(slope)
-    ranks[slope.abs().argsort()] = torch.arange(1, len(slope) + 1, dtype=slope.dtype)
+    ranks[order] = (last - (count.to(slope.dtype) - 1) / 2)[tie]  # the run's average position
     return slope.sign() * ranks / len(slope)
 
 
