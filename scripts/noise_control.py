@@ -39,8 +39,10 @@ class DemoBranches:
     """Stands in for BranchRunner: branch states from demonstration frames of one task, random returns."""
 
     def __init__(self, ds, task: str, seed: int, action_shape: tuple[int, int], returns: str = "random"):
-        self.ds, self.task, self.shape, self.returns = ds, task, action_shape, returns
-        if not any(task.lower() in name.lower() for name in ds.tasks):  # frames() would draw forever
+        self.ds, self.shape, self.returns = ds, action_shape, returns
+        named = np.array([task.lower() in name.lower() for name in ds.tasks])
+        self.of_task = named[np.asarray(ds.arrays["task_index"], dtype=np.int64)]  # per frame, without loading it
+        if not self.of_task.any():  # frames() would draw forever
             raise SystemExit(f"--task {task!r}: no training task's instruction contains it")
         self.rng = np.random.default_rng(seed)
         self.env_steps = self.mismatches = 0  # no env: what branch_iteration reads
@@ -48,9 +50,9 @@ class DemoBranches:
     def frames(self, n: int) -> dict:
         rows = []
         while len(rows) < n:  # uniform over the task's frames
-            item = self.ds[int(self.rng.integers(len(self.ds)))]
-            if self.task.lower() in item["task"].lower():
-                rows.append(item)
+            i = int(self.rng.integers(len(self.ds)))
+            if self.of_task[i]:  # load only the frames kept
+                rows.append(self.ds[i])
         obs = {k: torch.stack([torch.as_tensor(r[k]) for r in rows]) for k in rows[0] if k.startswith("observation.")}
         obs["task"] = [r["task"] for r in rows]
         return obs
