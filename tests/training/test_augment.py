@@ -1,5 +1,6 @@
 """DrQ random shift and instruction rewording (issue 8)."""
 
+import pytest
 import torch
 
 from avavla.envs.instructions import INSTRUCTIONS, heldout_wordings, training_wordings
@@ -82,6 +83,25 @@ def test_ema_ramps_up_and_round_trips():
     ema.copy_to_params()
     assert torch.equal(p.detach(), ema.shadow[0])
     assert not EMA([p], 0.0).enabled
+
+
+def test_ema_averaged_lends_the_average_for_a_block_and_gives_the_trained_weights_back():
+    from avavla.training.supervised import EMA
+
+    p = torch.nn.Parameter(torch.zeros(3))
+    ema = EMA([p], 0.5)
+    with torch.no_grad():
+        p.fill_(2.0)
+    ema.update()  # the first ramped decay is 1/10: the shadow moves 90% of the way to 2
+    with ema.averaged():
+        assert torch.allclose(p.detach(), torch.full((3,), 1.8))
+    assert torch.equal(p.detach(), torch.full((3,), 2.0))
+    with pytest.raises(RuntimeError), ema.averaged():
+        raise RuntimeError("a failed save")
+    assert torch.equal(p.detach(), torch.full((3,), 2.0))  # restored on an error too
+    off = EMA([p], 0.0)
+    with off.averaged():
+        assert torch.equal(p.detach(), torch.full((3,), 2.0))
 
 
 def test_stage3_augments_its_supervised_batches_only_when_asked():

@@ -15,7 +15,7 @@ from avavla.training.config import TRAINED_MODULES, PPOConfig, TrainConfig
 from avavla.training.gae import gae
 from avavla.training.ppo import PPOLoss, make_optimizers, ppo_update, run_ppo, untrained_modules
 from avavla.training.ppo_rollout import Rollout, reasoning_rewards, sample_step
-from avavla.training.run import JsonlLogger, StageRun, frozen
+from avavla.training.run import JsonlLogger, StageRun, frozen, snapshot_root
 from avavla.utils.fake import fake_obs
 
 CLEANRL_KEYS = (
@@ -432,6 +432,26 @@ def test_run_ppo_on_reach_logs_checkpoints_and_resumes(tmp_path, monkeypatch):
     for k, v in resumed.model.exit_gate.state_dict().items():
         torch.testing.assert_close(v, gate[k])  # Stage 4 calibrates g_omega; PPO leaves it alone
     assert all(p.requires_grad for p in resumed.model.exit_gate.parameters())
+
+
+def test_snapshots_keep_the_policy_of_every_nth_iteration_beside_the_stage(tmp_path):
+    train = TrainConfig.preset_config("tiny")
+    cfg = dataclasses.replace(train.ppo, iterations=3, snapshot_every=1, max_episode_steps=10)
+    policy = AVAPolicy(train.model.with_overrides({"action_head": "gaussian"}))
+    run = stage_run(tmp_path)
+    run_ppo(policy, cfg, run, ["reach-v3"], async_envs=False)
+    root = snapshot_root(tmp_path, "ppo")
+    # the last iteration's policy is the stage's own: snapshots hold the ones before it
+    assert sorted(p.name for p in root.iterdir()) == ["iter_0001", "iter_0002"]
+    rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
+    for row in rows[:2]:
+        meta = json.loads((root / f"iter_{row['step']:04d}" / "snapshot.json").read_text())
+        assert meta == {"stage": "ppo", "iteration": row["step"], "env_steps": row["charts/env_steps"]}
+    first = AVAPolicy.from_pretrained(root / "iter_0001" / "policy").model.state_dict()
+    final = run.load_policy().model.state_dict()
+    assert any(not torch.equal(first[k], final[k]) for k in first)  # two more updates moved it
+    with pytest.raises(ValueError, match="snapshot_every"):
+        PPOConfig(snapshot_every=-1)
 
 
 def test_rloo_advantages_and_uninformative_groups():

@@ -199,6 +199,9 @@ class PPOConfig:
     max_episode_steps: int = 500  # env step limit during rollouts (the evaluation protocol's horizon)
     log_every: int = 1  # iterations between log.jsonl lines
     ckpt_every: int = 5  # iterations between resumable checkpoints
+    # iterations between policy snapshots kept for learning curves (0: none): <run>/ppo_snapshots/iter_NNNN,
+    # weights only (with EMA on, the average), for `avavla curve` to evaluate against env steps
+    snapshot_every: int = 0
     torch_threads: int = 1  # CPU intra-op threads during Stage 3 (0: torch's default); see ppo.run_ppo
 
     def __post_init__(self):
@@ -235,6 +238,8 @@ class PPOConfig:
                 "ppo.failure_credit scores failures by their best shaped reward; ppo.shaped_reward adds the shaped "
                 "reward to every step's return as well: set one of them"
             )
+        if self.snapshot_every < 0:
+            raise ValueError(f"ppo.snapshot_every={self.snapshot_every}: expected 0 (no snapshots) or iterations >= 1")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ppo.ema_decay={self.ema_decay}: expected 0 (off) <= decay < 1")
         if self.self_imitation_steps < 0 or self.self_imitation_capacity < 1:

@@ -443,6 +443,9 @@ def run_ppo(
                         run.log(step, metrics)
                     if step % cfg.ckpt_every == 0 and step < cfg.iterations:
                         run.save(policy, step, done=False, objects=objects, metrics=metrics)
+                    if cfg.snapshot_every and step % cfg.snapshot_every == 0 and step < cfg.iterations:
+                        with ema.averaged():  # the weights the stage would save if it ended here
+                            run.snapshot(policy, step, env_steps)
         finally:
             envs.close()
         if ema.enabled:

@@ -32,6 +32,12 @@ from avavla.utils.extras import require_extra
 from avavla.utils.io import atomic_dir, atomic_write_text, recover_interrupted_swap, remove_stale_temps
 
 STATE_PT, STATE_JSON = "trainer_state.pt", "trainer_state.json"
+SNAPSHOT_JSON = "snapshot.json"
+
+
+def snapshot_root(run_root: Path, stage: str) -> Path:
+    """Where StageRun.snapshot keeps a stage's snapshots: <run>/<stage>_snapshots."""
+    return Path(run_root) / f"{stage}_snapshots"
 
 
 # ---------------------------------------------------------------------------- distributed
@@ -270,6 +276,20 @@ class StageRun:
                     + "\n"
                 )
         self.barrier()
+
+    def snapshot(self, policy: AVAPolicy, step: int, env_steps: int) -> Path:
+        """Keep the policy as it is after `step` (rank 0; weights only, atomically) for learning curves.
+
+        It goes beside the stage's folder, <run>/<stage>_snapshots/iter_NNNN/{policy,snapshot.json}: the
+        stage folder itself is swapped whole on every checkpoint. snapshot.json holds the step and env steps."""
+        folder = snapshot_root(self.root, self.stage) / f"iter_{step:04d}"
+        if self.is_main:
+            with atomic_dir(folder) as tmp:
+                policy.save_pretrained(tmp / "policy")
+                meta = {"stage": self.stage, "iteration": step, "env_steps": int(env_steps)}
+                (tmp / SNAPSHOT_JSON).write_text(json.dumps(meta, indent=2) + "\n")
+        self.barrier()
+        return folder
 
     def status(self) -> dict | None:
         """{"step", "done", ...} of this stage's checkpoint, or None if there is none.

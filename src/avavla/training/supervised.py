@@ -8,6 +8,7 @@ action loss plus lambda2 * ||z_{k+1} - z_k||^2 (lambda1 = 0), with sampled u.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import warnings
 from collections.abc import Iterator
@@ -239,6 +240,22 @@ class EMA:
     def copy_to_params(self) -> None:
         for s, p in zip(self.shadow, self.params):
             p.copy_(s)
+
+    @contextlib.contextmanager
+    def averaged(self):
+        """The average in the parameters for the block, the trained weights back after it (disabled: as they are)."""
+        if not self.enabled:
+            yield
+            return
+        with torch.no_grad():
+            live = [p.detach().clone() for p in self.params]
+            self.copy_to_params()
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for p, w in zip(self.params, live):
+                    p.copy_(w)
 
     def state_dict(self) -> dict:
         return {"decay": self.decay, "updates": self.updates, "shadow": self.shadow}
