@@ -110,13 +110,21 @@ def length_cells(base: list[Run], runs: list[Run], first: bool) -> list[str]:
     return [median, f"{mean:+.1f} ({lo:+.1f} to {hi:+.1f}), {len(both)} ep."]
 
 
+def mean_reasoning(runs: list[Run]) -> float | None:
+    """Reasoning per control step over the runs, weighted by their control steps; None if any reports none."""
+    told = [r.reasoning for r in runs if r.reasoning]
+    if not told or len(told) < len(runs):
+        return None
+    weights = [max(int(a.get("control_steps") or 0), 1) for a in told]
+    return sum(w * float(a["mean_reasoning_steps"]) for w, a in zip(weights, told)) / sum(weights)
+
+
 def reasoning_cells(runs: list[Run]) -> list[str]:
     """[reasoning per control step, p50 ms per policy call] of a row, "-" where its evaluations report none."""
-    told = [r.reasoning for r in runs if r.reasoning]
-    if len(told) < len(runs):
+    mean = mean_reasoning(runs)
+    if mean is None:
         return ["-", "-"]
-    weights = [max(int(a.get("control_steps") or 0), 1) for a in told]
-    mean = sum(w * float(a["mean_reasoning_steps"]) for w, a in zip(weights, told)) / sum(weights)
+    told = [r.reasoning for r in runs if r.reasoning]
     unit = told[0].get("reasoning_unit", "iterations")
     p50s = [float(a["latency_ms"]["p50"]) for a in told if isinstance(a.get("latency_ms"), dict)]
     return [f"{mean:.2f} {unit}", f"{np.mean(p50s):.2f}" if len(p50s) == len(told) else "-"]
