@@ -203,6 +203,9 @@ def test_stage3_with_the_branch_estimator_trains_an_l1_head_and_logs_its_figures
     for key in ("losses/branch_surrogate", "charts/branch_pairs", "charts/branch_mean_abs_slope", "charts/SPS"):
         assert all(key in r for r in rows), key
     assert rows[0]["charts/branch_pairs"] == 2 and rows[-1]["charts/branch_state_mismatches"] == 0
+    for r in rows:  # a pair that differs has a non-zero slope, and only such pairs do
+        assert 0 <= r["charts/branch_differing_pairs"] <= 2
+        assert (r["charts/branch_differing_pairs"] > 0) == (r["charts/branch_mean_abs_slope"] > 0)
     assert metrics["charts/env_steps"] > 0 and run.status()["done"]
     assert not torch.equal(head, policy.model.action_head.trunk[-1].weight)  # one optimiser step per iteration
     for k, v in policy.model.exit_gate.state_dict().items():

@@ -269,6 +269,8 @@ def branch_iteration(
             "charts/rollout_SPS": env_steps / (t1 - t0),
             "charts/branch_pairs": len(batch),
             "charts/branch_return": float(torch.cat([batch.r_plus, batch.r_minus]).mean()),
+            # pairs whose two branches returned differently: with success-only returns, the flips that train
+            "charts/branch_differing_pairs": int((batch.r_plus != batch.r_minus).sum()),
             "charts/branch_mean_abs_slope": float(slopes.mean()),
             "charts/branch_max_abs_slope": float(slopes.max()),
             "charts/branch_state_mismatches": envs.mismatches,  # 0 while the simulator is deterministic
