@@ -3,6 +3,7 @@ smoke run on Meta-World reach-v3 that checkpoints, is killed and resumes."""
 
 import dataclasses
 import json
+import os
 
 import numpy as np
 import pytest
@@ -452,6 +453,23 @@ def test_snapshots_keep_the_policy_of_every_nth_iteration_beside_the_stage(tmp_p
     assert any(not torch.equal(first[k], final[k]) for k in first)  # two more updates moved it
     with pytest.raises(ValueError, match="snapshot_every"):
         PPOConfig(snapshot_every=-1)
+
+
+def test_a_restarted_stage_drops_the_snapshots_past_its_checkpoint_and_what_a_kill_left(tmp_path):
+    policy = tiny_policy()
+    run = stage_run(tmp_path)
+    for it in (1, 2, 5):
+        run.snapshot(policy, it, 10 * it)
+    root = snapshot_root(tmp_path, "ppo")
+    dead = 2**22 + 12345  # above the default pid_max: no live process owns these temporaries
+    (root / f".iter_0003.tmp-{dead}-abc123").mkdir()  # a kill while a snapshot was being written
+    os.replace(root / "iter_0005", root / f".iter_0005.old-{dead}")  # a kill between atomic_dir's renames
+    (root / "iter_0006").mkdir()  # no snapshot.json: not one a StageRun wrote whole
+    removed = run.prune_snapshots(2)
+    assert sorted(p.name for p in root.iterdir()) == ["iter_0001", "iter_0002"]
+    assert {p.name for p in removed} >= {f".iter_0003.tmp-{dead}-abc123", "iter_0005", "iter_0006"}
+    run.prune_snapshots(0)  # a stage started from scratch keeps none of an earlier run's
+    assert list(root.iterdir()) == []
 
 
 def test_rloo_advantages_and_uninformative_groups():

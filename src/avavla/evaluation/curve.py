@@ -23,7 +23,7 @@ from pathlib import Path
 
 from avavla.evaluation.compare import Run, load_run, mean_reasoning, paired_arrays, paired_diff
 from avavla.evaluation.schema import wilson
-from avavla.utils.io import atomic_write_text
+from avavla.utils.io import atomic_write_bytes, atomic_write_text
 
 
 @dataclass
@@ -36,40 +36,76 @@ class Point:
 
 
 def curve_points(run_dir: Path, stage: str = "ppo", start: str | None = "warmup") -> list[Point]:
-    """The start stage's policy (0 env steps), the stage's snapshots and its own policy, in training order."""
+    """The start stage's policy (0 env steps), the stage's snapshots and its own policy, in training order.
+
+    A finished stage's policy is its last point (snapshots at or past its step are not this run's); an
+    unfinished stage's checkpoint is a point where no snapshot holds the same iteration."""
     from avavla.training.run import SNAPSHOT_JSON, STATE_JSON, snapshot_root
 
     points = []
-    if start and (run_dir / start / "policy").is_dir():
+    if start:
+        if not (run_dir / start / "policy").is_dir():
+            raise ValueError(
+                f"{run_dir}: no {start}/policy to start the curve from (--start names the stage {stage} "
+                f"started from; --start '' draws from the first snapshot)"
+            )
         points.append(Point(0, 0, run_dir / start / "policy"))
+    snapshots = []
     root = snapshot_root(run_dir, stage)
-    for folder in sorted(root.glob("iter_*")) if root.is_dir() else []:
+    for folder in root.glob("iter_*") if root.is_dir() else []:
         meta_path = folder / SNAPSHOT_JSON
         if not meta_path.is_file():
             continue  # not one StageRun.snapshot wrote (those appear whole or not at all)
-        meta = json.loads(meta_path.read_text())
-        points.append(Point(int(meta["iteration"]), int(meta["env_steps"]), folder / "policy"))
+        meta = _read_json(meta_path, ("iteration", "env_steps"))
+        snapshots.append(Point(int(meta["iteration"]), int(meta["env_steps"]), folder / "policy"))
     state = run_dir / stage / STATE_JSON
     if state.is_file() and (run_dir / stage / "policy").is_dir():
-        told = json.loads(state.read_text())
-        steps = int(told.get("metrics", {}).get("charts/env_steps", 0))
-        if not points or told["step"] > points[-1].iteration:
-            points.append(Point(int(told["step"]), steps, run_dir / stage / "policy"))
+        told = _read_json(state, ("step",))
+        step = int(told["step"])
+        steps = int((told.get("metrics") or {}).get("charts/env_steps", 0))
+        if told.get("done"):
+            snapshots = [p for p in snapshots if p.iteration < step]
+        if told.get("done") or all(p.iteration != step for p in snapshots):
+            snapshots.append(Point(step, steps, run_dir / stage / "policy"))
+    points += sorted(snapshots, key=lambda p: p.iteration)
     if not any(p.iteration for p in points):
         raise ValueError(
             f"{run_dir}: no {stage} policy or snapshot to draw (expected the --out folder of `avavla train` "
             f"with a {stage} stage; `--set ppo.snapshot_every=N` keeps the points between its start and end)"
         )
-    points.sort(key=lambda p: p.iteration)
     return points
+
+
+def _read_json(path: Path, keys: tuple[str, ...]) -> dict:
+    """A JSON object with these keys, or a ValueError that names the file."""
+    try:
+        told = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(told, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(told).__name__}")
+    missing = [k for k in keys if k not in told]
+    if missing:
+        raise ValueError(f"{path}: expected the keys {', '.join(keys)}; {', '.join(missing)} missing")
+    return told
+
+
+def weights_stamp(policy: Path) -> list:
+    """(name, size, mtime_ns) of a policy folder's files: the same path can hold new weights.
+
+    Not a content hash: safetensors writes its metadata in a varying order, so the bytes of one saved
+    policy differ between saves. A re-save of the same weights therefore reruns its points too."""
+    files = sorted(p for p in policy.rglob("*") if p.is_file())
+    return [[str(f.relative_to(policy)), f.stat().st_size, f.stat().st_mtime_ns] for f in files]
 
 
 POINT_JSON = "point.json"  # what an evaluation folder of the curve was run with
 
 
-def point_settings(point: Point, args: argparse.Namespace, seed: int) -> dict:
+def point_settings(point: Point, args: argparse.Namespace, seed: int, stamp: list) -> dict:
     return {
-        "policy": str(point.policy),
+        "policy": str(point.policy.resolve()),
+        "weights": stamp,
         "suite": args.suite,
         "episodes_per_task": args.episodes_per_task,
         "seed": seed,
@@ -192,9 +228,10 @@ def plot_curve(rows: list[dict], out: Path, title: str) -> Path | None:
     ax_k.set(xlabel="env steps", ylabel="reasoning iterations / control step", ylim=(0, None))
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
-    path = out / "curve.png"
-    fig.savefig(path, dpi=110)
+    path, buf = out / "curve.png", io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
     return path
 
 
@@ -206,9 +243,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", default="mt10", help="what `avavla eval --suite` takes")
     p.add_argument("--episodes-per-task", type=int, default=10)
     p.add_argument("--seeds", default="0", help="comma-separated evaluation seeds (sets); each point runs every one")
-    p.add_argument("--fixed-depth", type=int, help="run exactly this many reasoning iterations (no exit gate)")
-    p.add_argument("--tau", type=float, help="exit threshold (default: each checkpoint's calibrated tau)")
-    p.add_argument("--stage", default="ppo", help="the stage whose snapshots to draw")
+    budget = p.add_mutually_exclusive_group()
+    budget.add_argument("--fixed-depth", type=int, help="run exactly this many reasoning iterations (no exit gate)")
+    budget.add_argument(
+        "--tau", type=float, help="exit threshold (default: each policy's own, the config's before Stage 4 calibrates)"
+    )
+    p.add_argument("--stage", default="ppo", choices=["ppo"], help="the stage whose snapshots to draw")
     p.add_argument("--start", default="warmup", help="the stage it started from (its policy is the 0-step point)")
     p.add_argument("--n-envs", type=int, default=2, help="parallel env worker processes")
     p.add_argument("--max-steps", type=int, help="episode limit; default 500 on Meta-World, the suite's on LIBERO")
@@ -223,8 +263,8 @@ def parse_seeds(text: str) -> list[int]:
         seeds = [int(s) for s in text.split(",") if s.strip()]
     except ValueError:
         seeds = []
-    if not seeds or len(set(seeds)) != len(seeds):
-        raise ValueError(f"--seeds {text!r}: expected distinct comma-separated integers, e.g. 0,1")
+    if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ValueError(f"--seeds {text!r}: expected distinct comma-separated integers >= 0, e.g. 0,1")
     return seeds
 
 
@@ -239,12 +279,13 @@ def cli_main(argv: list[str]) -> int:
         points = curve_points(run_dir, args.stage, args.start)
         runs = []
         for point in points:
-            sets = []
+            sets, stamp = [], weights_stamp(point.policy)
             for seed in seeds:
                 folder = out / f"iter_{point.iteration:04d}" / f"set{seed}"
-                settings = point_settings(point, args, seed)
+                settings = point_settings(point, args, seed, stamp)
                 if not evaluated(folder, settings):
                     print(f"curve: iteration {point.iteration} ({point.policy}), set {seed}", file=sys.stderr)
+                    (folder / POINT_JSON).unlink(missing_ok=True)  # the old marker must not vouch for new results
                     evaluate_point(point, args, seed, folder)
                     atomic_write_text(folder / POINT_JSON, json.dumps(settings, indent=2) + "\n")
                 sets.append(load_run(folder))

@@ -158,6 +158,7 @@ def train(
             policy, results[stage] = run.load_policy(), {"skipped": "done", **status.get("metrics", {})}
             continue
         logger.rewind(stage, status["step"] if status else None)  # a killed run's lines past its checkpoint
+        run.prune_snapshots(status["step"] if status else 0)  # and its snapshots past it
         seed_everything(cfg.seed + STAGES.index(stage))  # same init on every rank; DDP also broadcasts
         if status:
             policy = run.load_policy()

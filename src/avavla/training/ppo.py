@@ -441,11 +441,12 @@ def run_ppo(
                     )
                     if step % cfg.log_every == 0 or step == cfg.iterations:
                         run.log(step, metrics)
-                    if step % cfg.ckpt_every == 0 and step < cfg.iterations:
-                        run.save(policy, step, done=False, objects=objects, metrics=metrics)
+                    # the snapshot first: a kill between the two then leaves it, not a checkpoint past it
                     if cfg.snapshot_every and step % cfg.snapshot_every == 0 and step < cfg.iterations:
                         with ema.averaged():  # the weights the stage would save if it ended here
                             run.snapshot(policy, step, env_steps)
+                    if step % cfg.ckpt_every == 0 and step < cfg.iterations:
+                        run.save(policy, step, done=False, objects=objects, metrics=metrics)
         finally:
             envs.close()
         if ema.enabled:

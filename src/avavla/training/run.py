@@ -15,6 +15,8 @@ import math
 import os
 import pickle
 import random
+import re
+import shutil
 import statistics
 import time
 import warnings
@@ -38,6 +40,17 @@ SNAPSHOT_JSON = "snapshot.json"
 def snapshot_root(run_root: Path, stage: str) -> Path:
     """Where StageRun.snapshot keeps a stage's snapshots: <run>/<stage>_snapshots."""
     return Path(run_root) / f"{stage}_snapshots"
+
+
+_SNAPSHOT_TEMP = re.compile(r"^\.(iter_\d+)\.(?:tmp|old)-")  # atomic_dir's temporaries of a snapshot
+
+
+def _snapshot_iteration(folder: Path) -> int | None:
+    """The iteration a snapshot folder's snapshot.json names; None if it has none that reads."""
+    try:
+        return int(json.loads((folder / SNAPSHOT_JSON).read_text())["iteration"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 # ---------------------------------------------------------------------------- distributed
@@ -290,6 +303,28 @@ class StageRun:
                 (tmp / SNAPSHOT_JSON).write_text(json.dumps(meta, indent=2) + "\n")
         self.barrier()
         return folder
+
+    def prune_snapshots(self, keep_through: int) -> list[Path]:
+        """Before a stage (re)starts from step `keep_through` (0: from scratch): delete the snapshots
+        past it, which came from a run that no longer exists, and what a kill left mid-snapshot
+        (rank 0). A resumed run writes the later ones again. Returns the folders removed."""
+        root = snapshot_root(self.root, self.stage)
+        removed: list[Path] = []
+        if self.is_main and root.is_dir():
+            names = {n for n in os.listdir(root) if n.startswith("iter_")}
+            names |= {m.group(1) for n in os.listdir(root) if (m := _SNAPSHOT_TEMP.match(n))}
+            for name in sorted(names):
+                recover_interrupted_swap(root / name)
+                removed += remove_stale_temps(root / name)
+                folder = root / name
+                iteration = _snapshot_iteration(folder) if folder.is_dir() else None
+                if iteration is not None and iteration <= keep_through:
+                    continue
+                if folder.exists():
+                    shutil.rmtree(folder, ignore_errors=True)
+                    removed.append(folder)
+        self.barrier()
+        return removed
 
     def status(self) -> dict | None:
         """{"step", "done", ...} of this stage's checkpoint, or None if there is none.
