@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from avavla.utils.io import atomic_dir, atomic_write_text, recover_interrupted_swap, remove_stale_temps
+from avavla.utils.io import atomic_dir, atomic_write_text, recover_interrupted_swap, remove_stale_temps, temp_targets
 
 
 @pytest.fixture
@@ -75,3 +75,10 @@ def test_a_swap_leaves_no_temporaries(tmp_path):
         with atomic_dir(tmp_path / "ckpt") as tmp:
             (tmp / "f").write_text(text)
     assert os.listdir(tmp_path) == ["ckpt"] and (tmp_path / "ckpt" / "f").read_text() == "second"
+
+
+def test_temp_targets_names_what_atomic_temporaries_belong_to(tmp_path):
+    for name in (".iter_0003.tmp-123-abc_9", ".iter_0005.old-77", ".a.b.tmp-5-xyz", "iter_0001", ".hidden", ".c.tmp-x"):
+        (tmp_path / name).mkdir()
+    assert temp_targets(tmp_path) == {"iter_0003", "iter_0005", "a.b"}
+    assert temp_targets(tmp_path / "absent") == set()

@@ -95,8 +95,8 @@ def weights_stamp(policy: Path) -> list:
 
     Not a content hash: safetensors writes its metadata in a varying order, so the bytes of one saved
     policy differ between saves. A re-save of the same weights therefore reruns its points too."""
-    files = sorted(p for p in policy.rglob("*") if p.is_file())
-    return [[str(f.relative_to(policy)), f.stat().st_size, f.stat().st_mtime_ns] for f in files]
+    stats = sorted((str(f.relative_to(policy)), f.stat()) for f in policy.rglob("*") if f.is_file())
+    return [[name, st.st_size, st.st_mtime_ns] for name, st in stats]
 
 
 POINT_JSON = "point.json"  # what an evaluation folder of the curve was run with
@@ -186,8 +186,10 @@ def markdown(rows: list[dict]) -> str:
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for r in rows:
-        diff = "-" if r["vs_start"] is None else f"{r['vs_start']:+.1f} ({r['vs_start_ci95'][0]:+.1f} to "
-        diff += "" if r["vs_start"] is None else f"{r['vs_start_ci95'][1]:+.1f})"
+        diff = "-"
+        if r["vs_start"] is not None:
+            lo, hi = r["vs_start_ci95"]
+            diff = f"{r['vs_start']:+.1f} ({lo:+.1f} to {hi:+.1f})"
         steps = "-" if r["mean_reasoning_iterations"] is None else f"{r['mean_reasoning_iterations']:.2f}"
         lines.append(
             f"| {r['iteration']} | {r['env_steps']:,} | {r['episodes']} | {r['success_rate']:.1f} "

@@ -15,7 +15,6 @@ import math
 import os
 import pickle
 import random
-import re
 import shutil
 import statistics
 import time
@@ -31,7 +30,13 @@ from tqdm import tqdm
 
 from avavla.policy import AVAPolicy
 from avavla.utils.extras import require_extra
-from avavla.utils.io import atomic_dir, atomic_write_text, recover_interrupted_swap, remove_stale_temps
+from avavla.utils.io import (
+    atomic_dir,
+    atomic_write_text,
+    recover_interrupted_swap,
+    remove_stale_temps,
+    temp_targets,
+)
 
 STATE_PT, STATE_JSON = "trainer_state.pt", "trainer_state.json"
 SNAPSHOT_JSON = "snapshot.json"
@@ -40,9 +45,6 @@ SNAPSHOT_JSON = "snapshot.json"
 def snapshot_root(run_root: Path, stage: str) -> Path:
     """Where StageRun.snapshot keeps a stage's snapshots: <run>/<stage>_snapshots."""
     return Path(run_root) / f"{stage}_snapshots"
-
-
-_SNAPSHOT_TEMP = re.compile(r"^\.(iter_\d+)\.(?:tmp|old)-")  # atomic_dir's temporaries of a snapshot
 
 
 def _snapshot_iteration(folder: Path) -> int | None:
@@ -311,8 +313,7 @@ class StageRun:
         root = snapshot_root(self.root, self.stage)
         removed: list[Path] = []
         if self.is_main and root.is_dir():
-            names = {n for n in os.listdir(root) if n.startswith("iter_")}
-            names |= {m.group(1) for n in os.listdir(root) if (m := _SNAPSHOT_TEMP.match(n))}
+            names = {n for n in [*os.listdir(root), *temp_targets(root)] if n.startswith("iter_")}
             for name in sorted(names):
                 recover_interrupted_swap(root / name)
                 removed += remove_stale_temps(root / name)

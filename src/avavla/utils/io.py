@@ -101,6 +101,17 @@ def recover_interrupted_swap(path: str | Path) -> bool:
     return True
 
 
+def temp_targets(folder: str | Path) -> set[str]:
+    """Names in `folder` that atomic temporaries (a write or swap under way, or left by a kill) belong to."""
+    found = set()
+    for name in os.listdir(folder) if Path(folder).is_dir() else []:
+        for kind in (TMP, OLD):
+            head, sep, _ = name[1:].rpartition(f".{kind}-")
+            if name.startswith(".") and sep and _temp_owner(name, Path(folder) / head, kind) is not None:
+                found.add(head)
+    return found
+
+
 def remove_stale_temps(path: str | Path) -> list[Path]:
     """Delete `path`'s temporaries left by killed processes (a live owner's are kept); returns them.
 
