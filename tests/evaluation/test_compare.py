@@ -171,3 +171,45 @@ def test_tasks_drops_the_reasoning_of_a_folder_it_cuts_and_keeps_a_whole_one(tmp
     assert cli_main([f"gate={both}", "--tasks", "reach-v3"]) == 0
     out = capsys.readouterr().out
     assert "| gate | 2 | 100.0" in out and "2.00 iterations" not in out  # the report covered push too
+
+
+def test_plus_joins_the_folders_of_one_seed_and_differences_get_an_interval_over_seeds(tmp_path, capsys):
+    def write(name, ok, first_seed):  # one evaluation set: episode seeds first_seed..
+        folder = tmp_path / name
+        folder.mkdir()
+        metrics = {"successes": ok, "seeds": list(range(first_seed, first_seed + len(ok)))}
+        (folder / "eval_info.json").write_text(json.dumps({"per_task": {"peg-insert-side-v3": metrics}}))
+        return str(folder)
+
+    # two training seeds, each evaluated on two sets; rl gains 2/8 = +25 points on seed 0 and 4/8 = +50 on seed 1
+    bc = [write(f"bc{s}{e}", [1, 0, 0, 0], 10_000 + 100 * e) for s in (0, 1) for e in (0, 1)]
+    rl = [
+        write("rl00", [1, 1, 0, 0], 10_000),
+        write("rl01", [1, 1, 0, 0], 10_100),
+        write("rl10", [1, 1, 1, 0], 10_000),
+        write("rl11", [1, 1, 1, 0], 10_100),
+    ]
+    spec = lambda label, d: f"{label}={d[0]}+{d[1]},{d[2]}+{d[3]}"  # noqa: E731
+    assert cli_main([spec("bc", bc), spec("rl", rl)]) == 0
+    out = capsys.readouterr().out
+    assert "vs bc over seeds (95% t)" in out
+    rl_row = next(line for line in out.splitlines() if line.startswith("| rl |"))
+    cells = [c.strip() for c in rl_row.strip("|").split("|")]
+    assert cells[1] == "16" and cells[2].startswith("62.5")  # 10 of 16 episodes pooled
+    assert cells[3].startswith("62.5 (")  # per-seed rates 50 and 75
+    assert cells[4].startswith("+37.5")  # pooled over the 16 pairs
+    # over the two seeds' differences (+25, +50): mean +37.5, t(1) half-width 12.706 * 17.68 / sqrt(2) = 158.8
+    assert cells[5] == "+37.5 (-100.0 to +100.0)"
+    # four unjoined folders are four seeds: the same pooled figure, a t-interval over four differences
+    assert cli_main([f"bc={','.join(bc)}", f"rl={','.join(rl)}"]) == 0
+    rl_row = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("| rl |"))
+    cells = [c.strip() for c in rl_row.strip("|").split("|")]
+    assert cells[4].startswith("+37.5") and cells[5].startswith("+37.5 (+") and cells[5] != "+37.5 (-100.0 to +100.0)"
+
+
+def test_rows_joined_into_seeds_differently_are_refused(tmp_path, capsys):
+    a, b, c, d = (write_eval(tmp_path / n, {"reach-v3": [1, 0]}) for n in "abcd")
+    assert cli_main([f"bc={a}+{b}", f"rl={c},{d}"]) == 2
+    assert "joined into seeds differently" in capsys.readouterr().err
+    assert cli_main(["bc=+", f"rl={c}"]) == 2  # a seed without folders
+    assert "expected LABEL=DIR" in capsys.readouterr().err

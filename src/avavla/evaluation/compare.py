@@ -1,16 +1,18 @@
 """`avavla compare`: success rates of several evaluations side by side, with 95% intervals.
 
 Each row is one policy: `LABEL=DIR[,DIR...]`, one `avavla eval --out DIR` folder per training
-seed (or per evaluation seed). A row's rate pools its episodes (Wilson interval); with two or
-more folders the per-folder rates also give a t-interval over seeds, the spread a reader should
-trust when training seeds differ. Every row after the first is compared with the first on the
-same episodes: folder i of a row is paired with folder i of the baseline, episode by episode
-(same task, same episode seed), and the difference gets a paired bootstrap interval over those
-episode pairs. Rows whose episodes do not match the baseline's are refused rather than compared
-unpaired. When evaluations report reasoning (AVA-VLA, CoT), two columns follow: reasoning per control
-step (iterations or tokens, averaged over the row's control steps) and the policy's p50 milliseconds
-per call inside the evaluation loop (one batch of the eval's envs, under whatever else ran: a
-side-by-side latency comes from `avavla bench latency`). A tau sweep is one row per `--tau`.
+seed (or per evaluation seed); `DIR+DIR` joins the folders of one seed (say its evaluation sets 0 and
+1) into one. A row's rate pools its episodes (Wilson interval); with two or more seeds the per-seed
+rates also give a t-interval over seeds, the spread a reader should trust when training seeds differ.
+Every row after the first is compared with the first on the same episodes: folder i of a row is
+paired with folder i of the baseline, episode by episode (same task, same episode seed), and the
+difference gets a paired bootstrap interval over those episode pairs (it holds the training seeds
+fixed), and with two or more seeds a t-interval over the seeds' paired differences (it does not).
+Rows whose episodes or seeds do not match the baseline's are refused rather than compared unpaired.
+When evaluations report reasoning (AVA-VLA, CoT), two columns follow: reasoning per control step
+(iterations or tokens, averaged over the row's control steps) and the policy's p50 milliseconds per
+call inside the evaluation loop (one batch of the eval's envs, under whatever else ran: a side-by-
+side latency comes from `avavla bench latency`). A tau sweep is one row per `--tau`.
 `--by group` gives one column per Meta-World difficulty group instead of one per task, and the
 unweighted mean over groups that published MT50 tables report (easy / medium / hard / very hard, mean).
 `--tasks` keeps only the named tasks' episodes of every folder, so a single-task evaluation pairs with
@@ -48,10 +50,7 @@ class Run:
     episodes: dict[tuple[str, int], int]
     reasoning: dict | None = None  # eval_info's "ava": mean_reasoning_steps, control_steps, latency_ms, ...
     lengths: dict[tuple[str, int], int] | None = None  # env steps per episode (None: the file has none)
-
-    @property
-    def rate(self) -> float:
-        return 100.0 * float(np.mean(list(self.episodes.values())))
+    seed: int = 0  # which of its row's seeds the folder belongs to (`+` joins folders of one seed)
 
 
 def load_run(folder: str | Path) -> Run:
@@ -87,7 +86,7 @@ def only_tasks(run: Run, tasks: set[str]) -> Run:
         held = sorted({t for t, _ in run.episodes})
         raise ValueError(f"{run.path} holds no episodes of --tasks {sorted(tasks)} (it holds {held})")
     lengths = None if run.lengths is None else {key: run.lengths[key] for key in kept}
-    return Run(run.path, kept, run.reasoning if len(kept) == len(run.episodes) else None, lengths)
+    return Run(run.path, kept, run.reasoning if len(kept) == len(run.episodes) else None, lengths, run.seed)
 
 
 def length_cells(base: list[Run], runs: list[Run], first: bool) -> list[str]:
@@ -171,11 +170,39 @@ def paired_arrays(base: list[Run], row: list[Run]) -> tuple[np.ndarray, np.ndarr
     return np.asarray(a), np.asarray(b)
 
 
+def seed_rates(runs: list[Run]) -> list[float]:
+    """Success (%) of each of a row's seeds, pooling the folders joined into it."""
+    seeds = sorted({r.seed for r in runs})
+    return [100 * float(np.mean([v for r in runs if r.seed == s for v in r.episodes.values()])) for s in seeds]
+
+
+def seed_diffs(base: list[Run], row: list[Run]) -> list[float]:
+    """Paired difference (points) of row against base per seed, over the episodes of that seed's folders."""
+    if [r.seed for r in base] != [r.seed for r in row]:
+        raise ValueError(
+            "the row's folders are joined into seeds differently from the baseline's: "
+            "give both the same DIR+DIR,DIR+DIR layout"
+        )
+    diffs = []
+    for s in sorted({r.seed for r in row}):
+        a, b = paired_arrays([r for r in base if r.seed == s], [r for r in row if r.seed == s])
+        diffs.append(100 * float(np.mean(b - a)))
+    return diffs
+
+
 def parse_row(spec: str) -> tuple[str, list[Run]]:
+    """LABEL=DIR[+DIR...][,DIR[+DIR...]...]: commas separate seeds, `+` joins the folders of one seed."""
     label, sep, dirs = spec.partition("=")
-    if not sep or not label or not dirs:
-        raise ValueError(f"row {spec!r}: expected LABEL=DIR[,DIR...]")
-    return label, [load_run(d) for d in dirs.split(",") if d]
+    groups = [[d for d in group.split("+") if d] for group in dirs.split(",") if group]
+    if not sep or not label or not groups or not all(groups):
+        raise ValueError(f"row {spec!r}: expected LABEL=DIR[+DIR...][,DIR[+DIR...]...]")
+    runs = []
+    for seed, group in enumerate(groups):
+        for d in group:
+            run = load_run(d)
+            run.seed = seed
+            runs.append(run)
+    return label, runs
 
 
 def rate_of(runs: list[Run], tasks: set[str]) -> float | None:
@@ -201,7 +228,9 @@ def columns(rows: list[tuple[str, list[Run]]], by: str) -> dict[str, set[str]]:
 def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = False) -> str:
     cols = columns(rows, by)
     names = list(cols) + (["mean of groups"] if by == "group" else [])
-    head = ["policy", "episodes", "success (95% Wilson)", "over seeds (95% t)", f"vs {rows[0][0]} (paired 95%)"]
+    base = rows[0][0]
+    head = ["policy", "episodes", "success (95% Wilson)", "over seeds (95% t)", f"vs {base} (paired 95%)"]
+    head.append(f"vs {base} over seeds (95% t)")
     reasons = any(r.reasoning for _, runs in rows for r in runs)
     if reasons:
         head += ["reasoning / step", "ms / call (p50, in the eval loop)"]
@@ -211,12 +240,16 @@ def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = F
     for i, (label, runs) in enumerate(rows):
         ok = [v for r in runs for v in r.episodes.values()]
         lo, hi = wilson(sum(ok), len(ok))
-        ti = t_interval([r.rate for r in runs])
-        seeds = f"{np.mean([r.rate for r in runs]):.1f} ({ti[0]:.1f} to {ti[1]:.1f})" if ti else "-"
-        diff = "-"
+        per_seed = seed_rates(runs)
+        ti = t_interval(per_seed)
+        seeds = f"{np.mean(per_seed):.1f} ({ti[0]:.1f} to {ti[1]:.1f})" if ti else "-"
+        diff = diff_seeds = "-"
         if i:
             d, dlo, dhi = paired_diff(*paired_arrays(rows[0][1], runs))
             diff = f"{d:+.1f} ({dlo:+.1f} to {dhi:+.1f})"
+            per_seed_diff = seed_diffs(rows[0][1], runs)
+            td = t_interval(per_seed_diff, -100.0, 100.0)
+            diff_seeds = f"{np.mean(per_seed_diff):+.1f} ({td[0]:+.1f} to {td[1]:+.1f})" if td else "-"
         rates = [rate_of(runs, tasks) for tasks in cols.values()]
         if by == "group":  # published tables average the groups, not the episodes
             told = [x for x in rates if x is not None]
@@ -227,7 +260,7 @@ def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = F
         if lengths:  # rows that do not pair with the baseline were refused by the success column above
             extra += length_cells(rows[0][1], runs, first=not i)
         lines.append(
-            f"| {label} | {len(ok)} | {100 * np.mean(ok):.1f} ({lo:.1f}-{hi:.1f}) | {seeds} | {diff} | "
+            f"| {label} | {len(ok)} | {100 * np.mean(ok):.1f} ({lo:.1f}-{hi:.1f}) | {seeds} | {diff} | {diff_seeds} | "
             + " | ".join(extra + per_task)
             + " |"
         )
@@ -238,7 +271,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="avavla compare", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("rows", nargs="+", metavar="LABEL=DIR[,DIR...]", help="the first row is the baseline")
+    p.add_argument(
+        "rows",
+        nargs="+",
+        metavar="LABEL=DIR[+DIR...][,DIR...]",
+        help="the first row is the baseline; commas separate seeds, + joins the folders of one seed",
+    )
     p.add_argument(
         "--by",
         choices=("task", "group"),
