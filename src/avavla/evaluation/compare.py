@@ -11,8 +11,8 @@ fixed), and with two or more seeds a t-interval over the seeds' paired differenc
 Rows whose episodes or seeds do not match the baseline's are refused rather than compared unpaired.
 When evaluations report reasoning (AVA-VLA, CoT), two columns follow: reasoning per control step
 (iterations or tokens, averaged over the row's control steps) and the policy's p50 milliseconds per
-call inside the evaluation loop (one batch of the eval's envs, under whatever else ran: a side-by-
-side latency comes from `avavla bench latency`). A tau sweep is one row per `--tau`.
+call inside the evaluation loop (one batch of the eval's envs, under whatever else ran: a
+side-by-side latency comes from `avavla bench latency`). A tau sweep is one row per `--tau`.
 `--by group` gives one column per Meta-World difficulty group instead of one per task, and the
 unweighted mean over groups that published MT50 tables report (easy / medium / hard / very hard, mean).
 `--tasks` keeps only the named tasks' episodes of every folder, so a single-task evaluation pairs with
