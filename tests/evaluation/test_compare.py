@@ -208,8 +208,11 @@ def test_plus_joins_the_folders_of_one_seed_and_differences_get_an_interval_over
 
 
 def test_rows_joined_into_seeds_differently_are_refused(tmp_path, capsys):
-    a, b, c, d = (write_eval(tmp_path / n, {"reach-v3": [1, 0]}) for n in "abcd")
+    a, c = (write_eval(tmp_path / n, {"reach-v3": [1, 0]}) for n in "ac")
+    b, d = (write_eval(tmp_path / n, {"push-v3": [1, 0]}) for n in "bd")  # other episodes than a's: a+b is one seed
     assert cli_main([f"bc={a}+{b}", f"rl={c},{d}"]) == 2
     assert "joined into seeds differently" in capsys.readouterr().err
+    assert cli_main([f"bc={a}+{c}", f"rl={d}"]) == 2  # the same episodes twice in one seed
+    assert "repeats episodes" in capsys.readouterr().err
     assert cli_main(["bc=+", f"rl={c}"]) == 2  # a seed without folders
     assert "expected LABEL=DIR" in capsys.readouterr().err

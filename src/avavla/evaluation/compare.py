@@ -198,8 +198,15 @@ def parse_row(spec: str) -> tuple[str, list[Run]]:
         raise ValueError(f"row {spec!r}: expected LABEL=DIR[+DIR...][,DIR[+DIR...]...]")
     runs = []
     for seed, group in enumerate(groups):
+        held: set[tuple[str, int]] = set()
         for d in group:
             run = load_run(d)
+            if held & run.episodes.keys():
+                raise ValueError(
+                    f"row {label!r}: {d} repeats episodes (task, episode seed) of the folders joined to it with '+': "
+                    "join evaluations of other episode seeds (e.g. --seed 0 and --seed 1)"
+                )
+            held |= run.episodes.keys()
             run.seed = seed
             runs.append(run)
     return label, runs
