@@ -176,18 +176,15 @@ def seed_rates(runs: list[Run]) -> list[float]:
     return [100 * float(np.mean([v for r in runs if r.seed == s for v in r.episodes.values()])) for s in seeds]
 
 
-def seed_diffs(base: list[Run], row: list[Run]) -> list[float]:
-    """Paired difference (points) of row against base per seed, over the episodes of that seed's folders."""
+def seed_diffs(base: list[Run], row: list[Run], diff: np.ndarray) -> list[float]:
+    """Per seed, the mean (points) of diff = row - base over paired_arrays(base, row)'s episode pairs."""
     if [r.seed for r in base] != [r.seed for r in row]:
         raise ValueError(
             "the row's folders are joined into seeds differently from the baseline's: "
             "give both the same DIR+DIR,DIR+DIR layout"
         )
-    diffs = []
-    for s in sorted({r.seed for r in row}):
-        a, b = paired_arrays([r for r in base if r.seed == s], [r for r in row if r.seed == s])
-        diffs.append(100 * float(np.mean(b - a)))
-    return diffs
+    owner = np.repeat([r.seed for r in row], [len(r.episodes) for r in row])  # paired_arrays goes folder by folder
+    return [100 * float(np.mean(diff[owner == s])) for s in np.unique(owner)]
 
 
 def parse_row(spec: str) -> tuple[str, list[Run]]:
@@ -252,9 +249,10 @@ def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = F
         seeds = f"{np.mean(per_seed):.1f} ({ti[0]:.1f} to {ti[1]:.1f})" if ti else "-"
         diff = diff_seeds = "-"
         if i:
-            d, dlo, dhi = paired_diff(*paired_arrays(rows[0][1], runs))
+            a, b = paired_arrays(rows[0][1], runs)
+            d, dlo, dhi = paired_diff(a, b)
             diff = f"{d:+.1f} ({dlo:+.1f} to {dhi:+.1f})"
-            per_seed_diff = seed_diffs(rows[0][1], runs)
+            per_seed_diff = seed_diffs(rows[0][1], runs, b - a)
             td = t_interval(per_seed_diff, -100.0, 100.0)
             diff_seeds = f"{np.mean(per_seed_diff):+.1f} ({td[0]:+.1f} to {td[1]:+.1f})" if td else "-"
         rates = [rate_of(runs, tasks) for tasks in cols.values()]

@@ -103,11 +103,14 @@ def recover_interrupted_swap(path: str | Path) -> bool:
 
 def temp_targets(folder: str | Path) -> set[str]:
     """Names in `folder` that atomic temporaries (a write or swap under way, or left by a kill) belong to."""
+    folder = Path(folder)
     found = set()
-    for name in os.listdir(folder) if Path(folder).is_dir() else []:
+    for name in os.listdir(folder) if folder.is_dir() else []:
+        if not name.startswith("."):
+            continue
         for kind in (TMP, OLD):
             head, sep, _ = name[1:].rpartition(f".{kind}-")
-            if name.startswith(".") and sep and _temp_owner(name, Path(folder) / head, kind) is not None:
+            if sep and _temp_owner(name, folder / head, kind) is not None:
                 found.add(head)
     return found
 
