@@ -1,3 +1,5 @@
+import types
+
 import numpy as np
 import pytest
 
@@ -97,3 +99,10 @@ def test_reasoning_trace_keeps_active_samples_of_each_new_call():
     assert out["reasoning_steps_histogram"] == {"1": 1, "2": 1, "3": 1}
     assert out["exit_score"]["mean"] == pytest.approx((0.2 + 0.6 + 0.4) / 3)
     assert out["exit_rule"] == {"tau": 0.5, "min_steps": 1, "max_steps": 3} and out["latency_ms"]["mean"] == 2.0
+    policy.config = types.SimpleNamespace(exit_rule="agreement", agreement_eta=0.03)  # DeeR-VLA's rule: no tau
+    assert trace.summary(policy)["exit_rule"] == {
+        "min_steps": 1,
+        "max_steps": 3,
+        "rule": "agreement",
+        "agreement_eta": 0.03,
+    }

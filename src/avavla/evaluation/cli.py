@@ -42,6 +42,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--fixed-depth", type=int, help="AVA policies: run exactly this many reasoning iterations (no exit gate)"
     )
     p.add_argument("--tau", type=float, help="AVA policies: exit threshold (default: the checkpoint's calibrated tau)")
+    p.add_argument(
+        "--agreement",
+        type=float,
+        metavar="ETA",
+        help="AVA policies: DeeR-VLA's exit rule in place of the gate: stop once two successive iterations' "
+        "executed actions differ by at most ETA (normalised units)",
+    )
     p.add_argument("--truncate-tokens", type=int, help="CoT policies: stop reasoning after this many tokens")
     p.add_argument(
         "--truncate-ms",
@@ -88,12 +95,20 @@ def env_overrides(policy, args: argparse.Namespace, libero: bool = False) -> dic
 
 
 def set_budgets(policy, args: argparse.Namespace) -> None:
-    """--fixed-depth / --tau on an AVA-VLA policy, --truncate-* on a CoT policy; each refused on the other."""
+    """--fixed-depth / --tau / --agreement on an AVA-VLA policy, --truncate-* on a CoT policy; each refused on
+    the other."""
     cot = getattr(policy, "name", None) == "cot"
-    if args.fixed_depth is not None or args.tau is not None:
+    agreement = getattr(args, "agreement", None)
+    if args.fixed_depth is not None or args.tau is not None or agreement is not None:
         if not hasattr(policy, "set_exit") or cot:
-            raise SystemExit(f"--fixed-depth/--tau need an AVA-VLA checkpoint, not --policy {args.policy}")
-        if args.fixed_depth is not None:  # tau > 1 never exits early: exactly fixed_depth iterations
+            raise SystemExit(f"--fixed-depth/--tau/--agreement need an AVA-VLA checkpoint, not --policy {args.policy}")
+        if agreement is not None:
+            if args.fixed_depth is not None or args.tau is not None:
+                raise SystemExit("--agreement replaces the gate: it takes no --tau and no --fixed-depth")
+            if not agreement >= 0:
+                raise SystemExit(f"--agreement: ETA must be >= 0 (normalised action units), got {agreement}")
+            policy.set_exit_rule("agreement", agreement)
+        elif args.fixed_depth is not None:  # tau > 1 never exits early: exactly fixed_depth iterations
             policy.set_exit(tau=2.0, min_steps=args.fixed_depth, max_steps=args.fixed_depth)
         else:
             policy.set_exit(tau=args.tau)

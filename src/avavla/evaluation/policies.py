@@ -113,6 +113,12 @@ class ReasoningTrace:
             "latency_ms": _quantiles(np.asarray(self.infer_ms)) | {"batch_size": int(np.median(self.batch_sizes))},
             "exit_rule": {k: getattr(policy, k) for k in ("tau", "min_steps", "max_steps") if hasattr(policy, k)},
         }
+        config = getattr(policy, "config", None)
+        if getattr(config, "exit_rule", None) is not None:
+            out["exit_rule"]["rule"] = config.exit_rule
+            if config.exit_rule == "agreement":  # the gate's tau is unused then
+                out["exit_rule"].pop("tau", None)
+                out["exit_rule"]["agreement_eta"] = config.agreement_eta
         if self.exit_scores:
             scores = np.concatenate(self.exit_scores)
             out["exit_score"] = _quantiles(scores[np.isfinite(scores)])

@@ -28,6 +28,7 @@ from torch import nn
 from avavla.config import AVAConfig, policy_name
 from avavla.model.ava import AVAModel, ReasoningContext, ReasoningResult
 from avavla.model.early_exit import OnExit
+from avavla.model.encoder import EncodedObs
 from avavla.policy.inputs import (
     ACTION_MARGIN,
     LATENT_BOUND,
@@ -104,6 +105,13 @@ class AVAPolicy(nn.Module):
         self.max_steps = self.max_steps if max_steps is None else int(max_steps)
         if not 1 <= self.min_steps <= self.max_steps:
             raise ValueError(f"need 1 <= min_steps <= max_steps, got {self.min_steps}, {self.max_steps}")
+
+    def set_exit_rule(self, rule: str, agreement_eta: float | None = None) -> None:
+        """Switch the exit rule at inference: "gate" (g_omega(z) > tau) or "agreement" (DeeR-VLA: exit once
+        successive iterations' executed actions moved by at most agreement_eta, normalised units)."""
+        eta = {} if agreement_eta is None else {"agreement_eta": float(agreement_eta)}
+        self.config = self.config.with_overrides({"exit_rule": rule, **eta})  # validated there
+        self.model.cfg = self.config  # the loop reads the rule from the model's config
 
     def _autocast(self):
         if self.device.type == "cuda" and self.config.autocast_bf16:
@@ -188,6 +196,10 @@ class AVAPolicy(nn.Module):
         carried=True (inference) fills missing history keys from the previous call; training
         batches must carry them (carried=False).
         """
+        return self.model.context(self.encode_obs(obs, carried))
+
+    def encode_obs(self, obs: dict, carried: bool) -> EncodedObs:
+        """The encoder's tokens o~ of a validated observation, before the reasoning context projects them."""
         dev = self.device
         images = [img.to(dev, non_blocking=True) for img in obs["images"]]
         raw_state = obs["state"].to(dev)
@@ -196,7 +208,7 @@ class AVAPolicy(nn.Module):
         state = self.normalizer.state(raw_state).to(first.weight.dtype)
         history = self._history_vector(obs, state.shape[0], carried)
         history = None if history is None else history.to(state.dtype)
-        return self.model.context(self.model.encoder(images, state, obs["tasks"], history))
+        return self.model.encoder(images, state, obs["tasks"], history)
 
     # ------------------------------------------------------------------ training
     def forward(
