@@ -3,6 +3,7 @@ sweep against the inference loop, and run_calibrate end to end on a synthetic da
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -270,3 +271,131 @@ def test_agreement_rule_exits_where_successive_depths_agree():
     )
     assert agreement_depths(trace, 0.05, 1, 1).tolist() == [3, 2, 4]
     assert agreement_depths(trace, 0.05, 3, 1).tolist() == [3, 4, 4]  # min_steps 3: depth 2 may not exit
+
+
+# ---------------------------------------------------------------------------- closed-loop frames
+def test_a_frame_without_demonstration_is_scored_against_full_depth(dataset):
+    from avavla.training.calibrate import trace_batch
+
+    root, _, val = dataset
+    batch = next(iter(loader(root, val)))
+    without = {k: v for k, v in batch.items() if k not in ("action", "action_is_pad")}
+    trace = trace_batch(tiny_policy(root), without, CalibrateConfig())
+    assert torch.equal(trace.target, trace.actions[:, -1])
+    assert trace.error[:, -1].abs().max() == 0 and trace.error[:, 0].max() > 0
+
+
+def test_rollout_settings_are_checked():
+    with pytest.raises(ValueError, match="no demonstration to score the look-ahead labels"):
+        CalibrateConfig(frames="rollouts", label_rule="lookahead")
+    CalibrateConfig(frames="rollouts", label_rule="lookahead", quality="value")  # the critic needs no demo
+    with pytest.raises(ValueError, match="rollout_episodes >= 2"):
+        CalibrateConfig(frames="rollouts", rollout_episodes=1)
+    with pytest.raises(ValueError, match="demos"):
+        CalibrateConfig(frames="rollout")
+
+
+def test_calibration_seeds_are_training_seeds():
+    from avavla.envs import calibration_seed, is_eval_seed
+    from avavla.envs.seeding import CALIBRATION_SEED_OFFSET
+
+    seeds = [calibration_seed(s, e) for s in range(3) for e in range(200)]
+    assert not any(is_eval_seed(x) for x in seeds) and min(seeds) >= CALIBRATION_SEED_OFFSET
+    assert len({calibration_seed(0, e) for e in range(1000)}) == 1000  # one run's episodes never repeat a layout
+    with pytest.raises(ValueError):
+        calibration_seed(0, -1)
+
+
+@pytest.mark.sim
+def test_rollout_frames_are_the_replanning_steps_of_each_episode(dataset):
+    from avavla.envs import EnvConfig, calibration_seed
+    from avavla.evaluation.evaluate import make_eval_env
+    from avavla.training.calibration_frames import rollout_frames, split_by_episode
+
+    root, _, _ = dataset
+    policy = tiny_policy(root)
+    policy.set_exit(tau=0.2)
+    every, steps = TINY.n_action_steps, 5
+    frames, summary = rollout_frames(
+        policy, ["reach-v3"], 3, 7, n_envs=2, max_steps=steps, progress=False, async_=False
+    )
+    assert policy.tau == 0.2  # the exit rule is restored after the full-depth rollouts
+    assert summary["episodes"] == 3 and summary["n_frames"] == len(frames)
+    # 3 episodes over 2 envs: the second batch's spare env records nothing; replans at steps 0, 2, 4
+    assert sorted(set(frames.episode.tolist())) == [0, 1, 2]
+    for e in range(3):
+        assert frames.frame_index[frames.episode == e].tolist() == list(range(0, steps, every))
+    # episode e is the layout of calibration_seed(7, e): its first frame is that reset's image
+    env = make_eval_env(EnvConfig(task="reach-v3", image_size=TINY.image_size, cameras=TINY.cameras, max_steps=steps))
+    key = "observation.images.corner2"
+    for e in range(3):
+        obs, _ = env.reset(seed=calibration_seed(7, e))
+        first = frames.obs[key][(frames.episode == e) & (frames.frame_index == 0)]
+        assert np.array_equal(first[0], obs[key])
+    env.close()
+    train, val = split_by_episode(frames)
+    assert set(train.episode.tolist()) == {0, 2} and set(val.episode.tolist()) == {1}
+    batch = next(val.batches(64))
+    assert batch[key].shape == (len(val), TINY.image_size, TINY.image_size, 3) and "action" not in batch
+
+
+@pytest.mark.sim
+def test_run_calibrate_on_rollouts_end_to_end(dataset, tmp_path):
+    root, _, _ = dataset
+    policy = tiny_policy(root)
+    cfg = CalibrateConfig(
+        frames="rollouts",
+        rollout_episodes=4,
+        rollout_n_envs=2,
+        rollout_max_steps=8,
+        steps=10,
+        batch_size=8,
+        risk_epsilon=0.01,
+        risk_stride=2,
+    )
+    run = stage_run(tmp_path)
+    result = run_calibrate(policy, cfg, run, tasks=["reach-v3"], async_envs=False)
+    table = json.loads((run.dir / CALIBRATION_JSON).read_text())
+    assert table["frames"] == "rollouts" and table["rollouts"]["episodes"] == 4
+    # even episodes train the gate, odd ones are the risk test's frames: 2 episodes x 4 replans each
+    assert result["n_train"] == result["n_val"] == 8 == table["rollouts"]["n_val_frames"]
+    assert result["n_risk_samples"] == 8  # replans at steps 0, 2, 4, 6 are all a stride of 2 apart
+    assert "closed-loop rollout frames" in result["bound"]["samples"]
+    assert result["full_depth"]["action_error"] == 0.0  # scored against full depth itself
+    with pytest.raises(ValueError, match="needs the suite's tasks"):
+        run_calibrate(tiny_policy(root), cfg, stage_run(tmp_path / "other"), tasks=[])
+
+
+def test_distillation_pulls_early_depths_onto_the_starting_full_depth(dataset):
+    from avavla.policy.inputs import check_observation
+    from avavla.training.depth_distill import FROZEN, depth_actions, distill_depths
+
+    root, train, _ = dataset
+    policy = tiny_policy(root)
+    batches = list(loader(root, train, batch_size=16))[:3]
+    start = [depth_actions(policy, b, grad=False) for b in batches]
+    before = torch.cat([(a - a[:, -1:]).abs().amax((-1, -2)) for a in start]).mean(0)  # (K,) from full depth
+    frozen = {n: p.clone() for n, p in policy.model.named_parameters() if n.startswith(FROZEN)}
+    cfg = CalibrateConfig(distill_steps=60, distill_lr=3e-3, log_every=20)
+    result = distill_depths(policy, batches, cfg, seed=0)
+    after = torch.tensor(result["deviation"])  # against the same starting full-depth actions
+    assert after[0] < 0.5 * before[0] and result["last_loss"] < result["first_loss"]
+    assert all(torch.equal(p, frozen[n]) for n, p in policy.model.named_parameters() if n in frozen)
+    # what inference runs (fused, gate exit at depth 1) is the distilled model, not a stale cache
+    obs = check_observation(next(iter(loader(root, train, batch_size=4))), policy.config, batched=True)
+    policy.set_exit(tau=-1.0)  # every score exceeds it: exit at min_steps = 1
+    ctx, res, _ = policy.reason(obs)
+    with torch.no_grad():
+        fresh = policy.model.decode(res.z, ctx)
+        direct = depth_actions(policy, next(iter(loader(root, train, batch_size=4))), grad=False)[:, 0]
+    assert torch.allclose(fresh[:, : TINY.n_action_steps], direct, atol=1e-5)
+
+
+def test_calibrate_with_distillation_records_it_and_keeps_the_gate_frames_apart(dataset, tmp_path):
+    root, train, val = dataset
+    cfg = CalibrateConfig(steps=5, batch_size=16, max_batches=2, distill_steps=4)
+    result = run_calibrate(tiny_policy(root), cfg, stage_run(tmp_path), loader(root, train), loader(root, val))
+    assert result["distill"]["steps"] == 4 and len(result["distill"]["deviation"]) == TINY.max_steps
+    assert json.loads((tmp_path / "calibrate" / CALIBRATION_JSON).read_text())["distill"] == result["distill"]
+    with pytest.raises(ValueError, match="distill_steps >= 0"):
+        CalibrateConfig(distill_steps=-1)

@@ -82,3 +82,19 @@ def test_missing_mirror_packages_name_their_extra(dataset, tmp_path, no_package,
     with pytest.raises(SystemExit, match=r"--wandb needs the 'wandb' extra .*pip install 'avavla\[wandb\]'$"):
         cli_main([*argv, "--wandb", "proj"])
     assert not (tmp_path / "run").exists()
+
+
+def test_calibrating_on_rollouts_needs_the_simulator_not_held_out_episodes(tmp_path, no_package):
+    from avavla.policy import AVAPolicy
+    from avavla.training.preflight import check_preconditions
+
+    root = make_synthetic_dataset(tmp_path / "ds", episodes_per_task=1, image_size=32)  # nothing to hold out
+    out = tmp_path / "run"
+    cfg = _cfg(root, out, **{"calibrate.frames": "rollouts", "suite": "reach-v3"})
+    AVAPolicy(cfg.model).save_pretrained(out / "ppo" / "policy")  # Stage 4 starts from a Stage 3 checkpoint
+    assert check_preconditions(cfg, ["calibrate"]) is None  # no stage left reads the demonstrations
+    with pytest.raises(ValueError, match="stage 'calibrate' needs held-out episodes"):
+        check_preconditions(_cfg(root, out), ["calibrate"])  # demo frames: the held-out episodes are needed
+    no_package("metaworld")
+    with pytest.raises(ValueError, match=r"stage 'calibrate' .* needs the 'sim' extra"):
+        check_preconditions(cfg, ["calibrate"])

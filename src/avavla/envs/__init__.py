@@ -9,7 +9,7 @@ from __future__ import annotations
 import importlib
 
 from avavla.envs.instructions import INSTRUCTIONS, instruction_for
-from avavla.envs.seeding import EVAL_SEED_OFFSET, eval_episode_seed, is_eval_seed
+from avavla.envs.seeding import EVAL_SEED_OFFSET, calibration_seed, eval_episode_seed, is_eval_seed
 from avavla.envs.suites import ALL_TASKS, GROUPS, MT10, SUITES, canonical_task, resolve_suite, task_group
 
 _LAZY = {
@@ -35,6 +35,7 @@ __all__ = [
     "INSTRUCTIONS",
     "MT10",
     "SUITES",
+    "calibration_seed",
     "canonical_task",
     "eval_episode_seed",
     "instruction_for",

@@ -1,5 +1,9 @@
 """Stage 4: exit-gate calibration (paper appendix "Stage 4: Exit Gate Calibration").
 
+The frames are held-out demonstration episodes (calibrate.frames "demos") or the policy's own
+closed-loop states (frames "rollouts", training/calibration_frames.py). With calibrate.distill_steps
+the early depths are first distilled onto the full depth on the gate's frames (training/depth_distill.py).
+
 1. Trace: unroll K = max_steps reasoning iterations with mean u (as inference does) and score the
    decision quality of every latent z_1..z_K: minus the action error against the demonstration,
    or the critic's value V(z_k).
@@ -41,6 +45,7 @@ from avavla.utils.names import lookup
 CALIBRATION_JSON = "calibration.json"
 NEVER_EXIT_TAU = 1.01  # g_omega is a sigmoid, so score > 1.01 never holds: always run max_steps
 QUALITIES = ("action_error", "value")
+FRAME_SOURCES = {"demos": "demonstration", "rollouts": "closed-loop rollout"}  # calibrate.frames -> its words
 
 
 # ---------------------------------------------------------------------------- labels
@@ -107,9 +112,6 @@ def trace_batch(policy: AVAPolicy, batch: dict, cfg: CalibrateConfig) -> DepthTr
     """Unroll policy.max_steps iterations with mean u (the inference update) and label each z_k."""
     lookup("calibration quality", cfg.quality, dict.fromkeys(QUALITIES))
     obs = check_observation(batch, policy.config, batched=True)
-    target = policy._action_target(batch)  # (B, H, A)
-    is_pad = torch.as_tensor(batch.get("action_is_pad", torch.zeros(target.shape[:2], dtype=torch.bool)))
-    is_pad = is_pad.to(policy.device)
     model = policy.model
     with policy._autocast():
         ctx = policy.encode(obs, carried=False)
@@ -117,6 +119,10 @@ def trace_batch(policy: AVAPolicy, batch: dict, cfg: CalibrateConfig) -> DepthTr
         z = torch.stack([s.z for s in steps], dim=1)  # (B, K, Dz)
         actions = torch.stack([model.act(s.z, ctx).mean for s in steps], dim=1).float()  # (B, K, H, A)
         values = torch.stack([model.critic(s.z, ctx.obs.pooled) for s in steps], dim=1).float()  # (B, K)
+    # a rollout frame (training/calibration_frames.py) has no demonstration: its target is full depth's chunk
+    target = policy._action_target(batch) if "action" in batch else actions[:, -1]  # (B, H, A)
+    is_pad = torch.as_tensor(batch.get("action_is_pad", torch.zeros(target.shape[:2], dtype=torch.bool)))
+    is_pad = is_pad.to(policy.device)
     quality = -action_error(actions, target, is_pad) if cfg.quality == "action_error" else values
     if cfg.label_rule == "deviation":
         labels = deviation_labels(actions, policy.config.n_action_steps, cfg.risk_epsilon)
@@ -354,7 +360,8 @@ def choose_tau(errors: dict[float, np.ndarray], cfg: CalibrateConfig) -> dict:
             "risk_upper_bound": 0.0 if row is None else bound,
             "statement": f"with probability >= {1 - cfg.risk_confidence:g}, "
             f"P(||a_exit - a_full||_inf > {cfg.risk_epsilon:g} over the executed actions) <= {cfg.risk_delta:g}",
-            "samples": f"held-out frames {cfg.risk_stride} env steps apart (one in {cfg.risk_stride})",
+            "samples": f"held-out {FRAME_SOURCES[cfg.frames]} frames {cfg.risk_stride} env steps apart "
+            f"(one in {cfg.risk_stride})",
         },
     }
 
@@ -373,7 +380,14 @@ def calibrate(
     run: StageRun | None = None,
     seed: int = 0,
 ) -> dict:
-    """Label, train the gate, sweep and choose tau on val_batches (disjoint from train_batches)."""
+    """Label, train the gate, sweep and choose tau on val_batches (disjoint from train_batches); with
+    cfg.distill_steps, distil the depths onto full depth on the train batches first (depth_distill.py)."""
+    distilled = None
+    if cfg.distill_steps:
+        from avavla.training.depth_distill import distill_depths
+
+        train_batches = list(islice(train_batches, cfg.max_batches))  # read twice: distillation, then the trace
+        distilled = distill_depths(policy, train_batches, cfg, run, seed)
     train = collect(policy, train_batches, cfg)
     gate_logs = train_gate(policy.model.exit_gate, train.z, train.labels, cfg, run, seed)
     val = collect(policy, val_batches, cfg)
@@ -399,6 +413,7 @@ def calibrate(
         "n_train": len(train.z),
         "n_val": len(val.z),
         "label_rule": cfg.label_rule,
+        "frames": cfg.frames,
         "n_risk_samples": len(risk_rows(val, cfg.risk_stride)),
         "risk_stride": cfg.risk_stride,
         "full_depth": {"mean_steps": float(policy.max_steps), "action_error": val.error[:, -1].mean().item()},
@@ -406,17 +421,34 @@ def calibrate(
         "ltt": choice["ltt"],
         "bound": choice["bound"],
         "agreement_rule": agreement,
+        "distill": distilled,
     }
 
 
 def run_calibrate(
-    policy: AVAPolicy, cfg: CalibrateConfig, run: StageRun, train_batches: Iterable[dict], val_batches: Iterable[dict]
+    policy: AVAPolicy,
+    cfg: CalibrateConfig,
+    run: StageRun,
+    train_batches: Iterable[dict] | None = None,
+    val_batches: Iterable[dict] | None = None,
+    tasks: list[str] | None = None,
+    async_envs: bool = True,
 ) -> dict:
-    """Stage 4 end to end: calibrate, save the policy with its tau, write run.dir/calibration.json."""
+    """Stage 4 end to end: calibrate, save the policy with its tau, write run.dir/calibration.json.
+
+    cfg.frames "demos" reads train_batches / val_batches (the held-out demonstration episodes);
+    "rollouts" runs the policy in `tasks` first (training/calibration_frames.py) and reads its frames."""
     status = run.status()
     if status is not None and status.get("done"):
         return _load_finished(policy, run, status)
+    rollouts = None
+    if cfg.frames == "rollouts":
+        train_batches, val_batches, rollouts = _rollout_batches(policy, cfg, run, tasks, async_envs)
+    elif train_batches is None or val_batches is None:
+        raise ValueError("calibrate.frames='demos' needs train_batches and val_batches")
     result = calibrate(policy, cfg, train_batches, val_batches, run, run.seed)
+    if rollouts is not None:
+        result["rollouts"] = rollouts
     run.log(
         cfg.steps,
         {k: result[k] for k in ("tau", "n_train", "n_val")}
@@ -426,6 +458,30 @@ def run_calibrate(
     run.save(policy, cfg.steps, done=True, metrics=result)
     _write_calibration(run, result)
     return result
+
+
+def _rollout_batches(
+    policy: AVAPolicy, cfg: CalibrateConfig, run: StageRun, tasks: list[str] | None, async_envs: bool = True
+):
+    """The gate's and the risk test's batches from closed-loop episodes, and the rollouts' summary."""
+    from avavla.training.calibration_frames import rollout_frames, split_by_episode
+
+    if not tasks:
+        raise ValueError("calibrate.frames='rollouts' needs the suite's tasks to roll the policy out in")
+    frames, summary = rollout_frames(
+        policy,
+        tasks,
+        cfg.rollout_episodes,
+        run.rank_seed,
+        cfg.rollout_n_envs,
+        cfg.rollout_max_steps,
+        progress=run.is_main and run.show_progress,
+        async_=async_envs,
+    )
+    train, val = split_by_episode(frames)
+    summary |= {"n_train_frames": len(train), "n_val_frames": len(val)}
+    run.log(0, {f"rollouts/{k}": v for k, v in summary.items()})
+    return train.batches(cfg.batch_size), val.batches(cfg.batch_size), summary
 
 
 def _bound_logs(bound: dict) -> dict:

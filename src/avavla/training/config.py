@@ -292,6 +292,9 @@ class PPOConfig:
                 lookup(f"ppo.{name}", getattr(self, name), dict.fromkeys(options))
 
 
+CALIBRATION_FRAMES = ("demos", "rollouts")
+
+
 @dataclass
 class CalibrateConfig:
     """Stage 4: exit-gate calibration (labels, BCE, tau sweep, risk-controlled tau)."""
@@ -315,10 +318,36 @@ class CalibrateConfig:
     risk_stride: int = 8  # the risk test keeps frames with frame_index % risk_stride == 0
     max_batches: int = 100  # batches for labels / the sweep, each of train and held-out (repeats are dropped)
     log_every: int = 25  # steps between log.jsonl lines
+    # where the gate and the risk test see states: "demos" (held-out demonstration episodes) or
+    # "rollouts" (the policy's own full-depth episodes in the suite's simulator; training/calibration_frames.py)
+    frames: str = "demos"
+    rollout_episodes: int = 16  # "rollouts": episodes per task (even ones train the gate, odd ones test the risk)
+    rollout_n_envs: int = 4  # "rollouts": parallel env worker processes
+    rollout_max_steps: int = 500  # "rollouts": episode limit (evaluation's on Meta-World)
+    # before the gate: Adam steps that distil every depth's executed actions onto the starting policy's
+    # full-depth ones on the gate's training frames (training/depth_distill.py; 0: off, the policy is kept)
+    distill_steps: int = 0
+    distill_lr: float = 1e-4  # its learning rate
 
     def __post_init__(self):
         if self.label_rule not in ("deviation", "lookahead"):
             lookup("label_rule", self.label_rule, dict.fromkeys(("deviation", "lookahead")))
+        if self.frames not in CALIBRATION_FRAMES:
+            lookup("calibrate.frames", self.frames, dict.fromkeys(CALIBRATION_FRAMES))
+        if self.frames == "rollouts":
+            if self.label_rule == "lookahead" and self.quality == "action_error":
+                raise ValueError(
+                    "calibrate.frames='rollouts' has no demonstration to score the look-ahead labels against: "
+                    "use label_rule='deviation', or quality='value'"
+                )
+            if self.rollout_episodes < 2 or self.rollout_n_envs < 1 or self.rollout_max_steps < 1:
+                raise ValueError(
+                    f"need rollout_episodes >= 2 (one to train the gate, one to test), rollout_n_envs >= 1 and "
+                    f"rollout_max_steps >= 1; got {self.rollout_episodes}, {self.rollout_n_envs}, "
+                    f"{self.rollout_max_steps}"
+                )
+        if self.distill_steps < 0 or not self.distill_lr > 0:
+            raise ValueError(f"need distill_steps >= 0 and distill_lr > 0, got {self.distill_steps}, {self.distill_lr}")
         if self.risk_stride < 1 or self.score_quantiles < 0:
             raise ValueError(
                 f"need risk_stride >= 1 and score_quantiles >= 0, got {self.risk_stride}, {self.score_quantiles}"

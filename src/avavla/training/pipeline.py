@@ -107,6 +107,10 @@ def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, d
         return run_ppo(policy, cfg.ppo, run, resolve_suite(cfg.suite), demos=demos, augment=augment)
     from avavla.training.calibrate import run_calibrate
 
+    if cfg.calibrate.frames == "rollouts":
+        from avavla.envs import resolve_suite
+
+        return run_calibrate(policy, cfg.calibrate, run, tasks=resolve_suite(cfg.suite))
     train_ds, val_ds = data()  # held-out episodes exist: check_preconditions refused a run without them
     return run_calibrate(
         policy,

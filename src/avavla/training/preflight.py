@@ -56,12 +56,13 @@ def check_preconditions(
                 f"stage {todo[0]!r} starts from the {previous!r} checkpoint, but {out / previous} "
                 f"has none; run `avavla train --stage {previous}` (or --stage all) first"
             )
-    if "ppo" in todo:
+    rollouts = "calibrate" in todo and cfg.calibrate.frames == "rollouts"
+    for stage in [s for s in todo if s == "ppo" or (s == "calibrate" and rollouts)]:
         from avavla.envs import resolve_suite
 
-        require_extra(SIM_MODULES, "sim", "stage 'ppo' (Meta-World rollouts)")
+        require_extra(SIM_MODULES, "sim", f"stage {stage!r} (Meta-World rollouts)")
         resolve_suite(cfg.suite)
-    if not any(s != "ppo" or cfg.ppo.bc_coef > 0 for s in todo):
+    if not any(reads_demos(cfg, s) for s in todo):
         return None
     from avavla.data import load_meta
     from avavla.data.dataset import check_features
@@ -72,7 +73,8 @@ def check_preconditions(
     split = episode_split(cfg, meta)
     if not split["train"]:
         raise ValueError(f"{cfg.data.root} has no episodes to train on")
-    if "calibrate" in todo and not split["val"]:  # the risk guarantee holds only on episodes the gate never saw
+    # the risk guarantee holds only on episodes the gate never saw
+    if "calibrate" in todo and not rollouts and not split["val"]:
         raise ValueError(
             f"stage 'calibrate' needs held-out episodes, and data.val_fraction={split['val_fraction']} "
             f"holds out none of the {len(split['train'])} in {cfg.data.root} (per task it holds out "
@@ -80,6 +82,15 @@ def check_preconditions(
             f"collect more episodes per task"
         )
     return split
+
+
+def reads_demos(cfg: TrainConfig, stage: str) -> bool:
+    """Whether `stage` reads the demonstrations (PPO only for its BC term, Stage 4 only on demo frames)."""
+    if stage == "ppo":
+        return cfg.ppo.bc_coef > 0
+    if stage == "calibrate":
+        return cfg.calibrate.frames == "demos"
+    return True
 
 
 def episode_split(cfg: TrainConfig, meta) -> dict:
