@@ -4,13 +4,15 @@ After Stage 3 the early depths lag the last one: RL moved the action the policy 
 depth, and the actions an early exit would execute still sit nearer the warmup's. On training seed
 2's peg-insert RL policy the executed actions of depth 1 deviate from depth 6's by more than 0.05
 (normalised units) on 43% of its own closed-loop states, and every exit rule that halved the
-reasoning cost 4-6 points of success (issue 9, docs/results.md). `calibrate.distill_steps` > 0
+reasoning cost 3-6 points of success (issue 9, docs/results.md). `calibrate.distill_steps` > 0
 regresses z_1..z_K's executed actions (mean u, as inference runs) onto the full-depth actions of
 the policy Stage 4 starts from, on the gate's training frames, before the gate is labelled and
 trained. The targets are that policy's own decisions, not demonstrations, so what it learnt in
-Stage 3 is what the early depths are taught; the full depth is in the loss too, which holds it in
-place. The encoder stays frozen (its tokens are computed without grad); the reasoning modules and
-the action head are tuned; the exit gate and the critic are not touched.
+Stage 3 is what the early depths are taught; the full depth is in the loss too, which limits how
+far it moves, but it does move: its closed-loop success fell 3.0 and 11.0 points on two RL policies
+(docs/results.md, "Exit on the RL policy"), so measure the distilled policy at full depth. The
+encoder stays frozen (its tokens are computed without grad); the reasoning modules and the action
+head are tuned; the exit gate and the critic are not touched.
 """
 
 from __future__ import annotations
