@@ -25,9 +25,8 @@ from tqdm import tqdm
 
 from avavla.evaluation.policies import PolicyRunner
 from avavla.policy import AVAPolicy
+from avavla.training.calibrate import NEVER_EXIT_TAU
 from avavla.utils.threads import torch_threads
-
-NEVER_EXIT = 1.01  # a sigmoid score never exceeds it: the rollouts run every iteration
 
 
 @dataclasses.dataclass
@@ -131,7 +130,7 @@ def rollout_frames(
     recorder = FrameRecorder(policy, every, c.action_dim)
     env_cfg = EnvConfig(task=tasks[0], image_size=c.image_size, cameras=tuple(c.cameras), max_steps=max_steps)
     saved = (policy.tau, policy.min_steps, policy.max_steps)
-    policy.set_exit(tau=NEVER_EXIT)
+    policy.set_exit(tau=NEVER_EXIT_TAU)  # the rollouts run every iteration
     was_training = policy.training
     policy.eval()
     started, successes, episode = time.perf_counter(), [], 0
