@@ -337,6 +337,7 @@ def test_rollout_frames_are_the_replanning_steps_of_each_episode(dataset):
     assert set(train.episode.tolist()) == {0, 2} and set(val.episode.tolist()) == {1}
     batch = next(val.batches(64))
     assert batch[key].shape == (len(val), TINY.image_size, TINY.image_size, 3) and "action" not in batch
+    assert batch["episode_index"].tolist() == val.episode.tolist()  # what the distillation's check split reads
 
 
 @pytest.mark.sim
@@ -376,8 +377,10 @@ def test_distillation_pulls_early_depths_onto_the_starting_full_depth(dataset):
     start = [depth_actions(policy, b, grad=False) for b in batches]
     before = torch.cat([(a - a[:, -1:]).abs().amax((-1, -2)) for a in start]).mean(0)  # (K,) from full depth
     frozen = {n: p.clone() for n, p in policy.model.named_parameters() if n.startswith(FROZEN)}
-    cfg = CalibrateConfig(distill_steps=60, distill_lr=3e-3, log_every=20)
+    cfg = CalibrateConfig(distill_steps=60, distill_lr=3e-3, log_every=20, distill_max_drift=1.0)
     result = distill_depths(policy, batches, cfg, seed=0)
+    n_frames = sum(len(b["task"]) for b in batches)
+    assert result["steps"] == 60 and result["n_frames"] + result["n_check_frames"] == n_frames
     after = torch.tensor(result["deviation"])  # against the same starting full-depth actions
     assert after[0] < 0.5 * before[0] and result["last_loss"] < result["first_loss"]
     assert all(torch.equal(p, frozen[n]) for n, p in policy.model.named_parameters() if n in frozen)
@@ -399,3 +402,55 @@ def test_calibrate_with_distillation_records_it_and_keeps_the_gate_frames_apart(
     assert json.loads((tmp_path / "calibrate" / CALIBRATION_JSON).read_text())["distill"] == result["distill"]
     with pytest.raises(ValueError, match="distill_steps >= 0"):
         CalibrateConfig(distill_steps=-1)
+
+
+def test_check_frames_are_whole_episodes_held_out_of_the_distillation(dataset):
+    from avavla.training.depth_distill import split_check_frames
+
+    batch = {
+        "episode_index": torch.tensor([0, 1, 2, 5, 8, 3]),
+        "observation.state": torch.arange(6.0)[:, None],
+        "task": ["a", "b", "c", "d", "e", "f"],
+    }
+    distilled, check = split_check_frames([batch])
+    assert check[0]["episode_index"].tolist() == [2, 5, 8] and check[0]["task"] == ["c", "d", "e"]
+    assert distilled[0]["episode_index"].tolist() == [0, 1, 3] and distilled[0]["task"] == ["a", "b", "f"]
+    assert distilled[0]["observation.state"].flatten().tolist() == [0.0, 1.0, 5.0]
+    # a dataset's batches carry their episode too: no held-out frame shares an episode with a distilled one
+    root, train, _ = dataset
+    distilled, check = split_check_frames(list(loader(root, train, batch_size=16)))
+    held = {int(e) for b in check for e in torch.as_tensor(b["episode_index"]).flatten()}
+    kept = {int(e) for b in distilled for e in torch.as_tensor(b["episode_index"]).flatten()}
+    assert held and kept and not held & kept and all(e % 3 == 2 for e in held)
+    # without an episode index, whole batches are held out (every third)
+    plain = [{"x": torch.zeros(2)} for _ in range(6)]
+    distilled, check = split_check_frames(plain)
+    assert len(distilled) == 4 and len(check) == 2
+
+
+def test_distillation_returns_to_the_last_check_within_the_drift_budget(dataset):
+    from avavla.training.depth_distill import depth_actions, distill_depths, split_check_frames, trained_parameters
+
+    root, train, _ = dataset
+    batches = list(loader(root, train, batch_size=16))
+    policy = tiny_policy(root)
+    start = [p.detach().clone() for p in trained_parameters(policy)]
+    _, check = split_check_frames(batches)
+    before = [depth_actions(policy, b, grad=False)[:, -1] for b in check]
+    # a large step moves the full depth on the held-out episodes at once: no drift is tolerated
+    cfg = CalibrateConfig(distill_steps=40, distill_lr=3e-2, distill_max_drift=0.0, distill_check_every=10)
+    result = distill_depths(policy, batches, cfg, seed=0)
+    assert result["checks"][0]["step"] == 0 and result["checks"][0]["drift"] == result["checks"][0]["mean_shift"] == 0.0
+    assert result["checks"][-1]["drift"] > 0.0 and result["steps"] == 0 and "drift" in result["stopped"]
+    assert len(result["checks"]) == 2 and result["n_check_frames"] == sum(len(b) for b in before) > 0
+    assert all(torch.equal(p, s) for p, s in zip(trained_parameters(policy), start))  # the weights it started with
+    after = [depth_actions(policy, b, grad=False)[:, -1] for b in check]
+    assert all(torch.allclose(a, b) for a, b in zip(after, before))
+    # with a budget the drift stays under, it keeps the last check's weights (here: every step)
+    policy = tiny_policy(root)
+    cfg = CalibrateConfig(distill_steps=20, distill_lr=1e-3, distill_max_drift=1.0, distill_check_every=10)
+    result = distill_depths(policy, batches, cfg, seed=0)
+    assert result["steps"] == 20 and result["stopped"] == "distill_steps reached"
+    assert not all(torch.equal(p, s) for p, s in zip(trained_parameters(policy), start))
+    with pytest.raises(ValueError, match="distill_max_drift"):
+        CalibrateConfig(distill_max_drift=1.5)

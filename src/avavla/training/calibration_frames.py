@@ -51,11 +51,13 @@ class Frames:
         )
 
     def batches(self, batch_size: int) -> Iterator[dict]:
-        """Consecutive batches in the policy's input format (no "action": the target is full depth)."""
+        """Consecutive batches in the policy's input format (no "action": the target is full depth), with
+        each row's episode and frame index as a dataset's batches carry them."""
         for start in range(0, len(self), batch_size):
             part = self.select(np.arange(start, min(start + batch_size, len(self))))
             batch: dict = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in part.obs.items()}
             batch["task"] = part.task
+            batch["episode_index"] = torch.from_numpy(part.episode)
             batch["frame_index"] = torch.from_numpy(part.frame_index)
             yield batch
 

@@ -326,8 +326,15 @@ class CalibrateConfig:
     rollout_max_steps: int = 500  # "rollouts": episode limit (evaluation's on Meta-World)
     # before the gate: Adam steps that distil every depth's executed actions onto the starting policy's
     # full-depth ones on the gate's training frames (training/depth_distill.py; 0: off, the policy is kept)
-    distill_steps: int = 0
+    distill_steps: int = 0  # the most Adam steps; fewer when the full depth drifts (below)
     distill_lr: float = 1e-4  # its learning rate
+    # the distillation stops, and returns to its last check within budget, once the full depth's executed
+    # actions moved by more than risk_epsilon on a larger share than this of held-out frames (one in three
+    # of the gate's episodes, not distilled on), so exits stay within 2 risk_epsilon of the starting policy
+    # with probability >= 1 - risk_delta - this; 1.0: never stop early (issue 9: 400 steps cost one RL
+    # policy 11 points at full depth, another 3)
+    distill_max_drift: float = 0.05
+    distill_check_every: int = 25  # steps between those checks
 
     def __post_init__(self):
         if self.label_rule not in ("deviation", "lookahead"):
@@ -348,6 +355,11 @@ class CalibrateConfig:
                 )
         if self.distill_steps < 0 or not self.distill_lr > 0:
             raise ValueError(f"need distill_steps >= 0 and distill_lr > 0, got {self.distill_steps}, {self.distill_lr}")
+        if not 0.0 <= self.distill_max_drift <= 1.0 or self.distill_check_every < 1:
+            raise ValueError(
+                f"need 0 <= distill_max_drift <= 1 (a share of frames) and distill_check_every >= 1, got "
+                f"{self.distill_max_drift}, {self.distill_check_every}"
+            )
         if self.risk_stride < 1 or self.score_quantiles < 0:
             raise ValueError(
                 f"need risk_stride >= 1 and score_quantiles >= 0, got {self.risk_stride}, {self.score_quantiles}"

@@ -8,11 +8,14 @@ reasoning cost 3-6 points of success (issue 9, docs/results.md). `calibrate.dist
 regresses z_1..z_K's executed actions (mean u, as inference runs) onto the full-depth actions of
 the policy Stage 4 starts from, on the gate's training frames, before the gate is labelled and
 trained. The targets are that policy's own decisions, not demonstrations, so what it learnt in
-Stage 3 is what the early depths are taught; the full depth is in the loss too, which limits how
-far it moves, but it does move: its closed-loop success fell 3.0 and 11.0 points on two RL policies
-(docs/results.md, "Exit on the RL policy"), so measure the distilled policy at full depth. The
-encoder stays frozen (its tokens are computed without grad); the reasoning modules and the action
-head are tuned; the exit gate and the critic are not touched.
+Stage 3 is what the early depths are taught; the full depth is in the loss too, but it moves on
+states it was not fitted on: with 400 steps its closed-loop success fell 3.0 and 11.0 points on two
+RL policies, with 100 steps the second held (docs/results.md, "Exit on the RL policy"). So one episode
+in three of the gate's frames is held out of the distillation, and every `distill_check_every` steps
+the share of those frames whose full-depth executed actions moved by more than risk_epsilon from the
+starting policy's is measured; past `distill_max_drift` the distillation returns to its last check
+within budget and stops. The encoder stays frozen (its tokens are computed without grad); the
+reasoning modules and the action head are tuned; the exit gate and the critic are not touched.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from avavla.training.config import CalibrateConfig
 from avavla.training.run import StageRun, clip_and_step
 
 FROZEN = ("encoder.", "exit_gate.", "critic.")  # parameter prefixes the distillation leaves alone
+CHECK_EVERY = 3  # one in CHECK_EVERY episodes of the gate's frames is held out of the distillation
 
 
 def depth_actions(policy: AVAPolicy, batch: dict, grad: bool) -> torch.Tensor:
@@ -44,21 +48,74 @@ def trained_parameters(policy: AVAPolicy) -> list[torch.nn.Parameter]:
     return [p for name, p in policy.model.named_parameters() if not name.startswith(FROZEN) and p.requires_grad]
 
 
+def split_check_frames(batches: list[dict], every: int = CHECK_EVERY) -> tuple[list[dict], list[dict]]:
+    """(distilled, check): the rows of episodes with episode_index % every == every - 1 are held out to
+    watch the full depth drift; batches without an episode index hold out every `every`-th batch."""
+    distilled: list[dict] = []
+    check: list[dict] = []
+    for i, batch in enumerate(batches):
+        if "episode_index" not in batch:
+            (check if i % every == every - 1 else distilled).append(batch)
+            continue
+        held = torch.as_tensor(batch["episode_index"]).reshape(-1) % every == every - 1
+        for rows, out in ((~held, distilled), (held, check)):
+            if rows.any():
+                out.append(_rows(batch, rows))
+    return distilled, check
+
+
+def _rows(batch: dict, rows: torch.Tensor) -> dict:
+    picked = rows.nonzero().flatten().tolist()
+    return {
+        k: v[rows] if isinstance(v, torch.Tensor) else [v[i] for i in picked] if isinstance(v, list) else v
+        for k, v in batch.items()
+    }
+
+
+def _check(policy: AVAPolicy, batches: list[dict], start: list[torch.Tensor], epsilon: float) -> dict:
+    """On held-out frames: the share whose full-depth executed actions moved by more than epsilon from
+    the starting policy's ("drift"), and the share of each depth's that lie further than epsilon from
+    the current full depth's (the exits the gate would have to refuse). With the gate's certificate
+    P(||a_exit - a_full|| > eps) <= delta, a drift share d gives P(||a_exit - a_start|| > 2 eps) <= delta + d
+    against the policy Stage 4 started from."""
+    moved, lag = [], []
+    for batch, target in zip(batches, start):
+        actions = depth_actions(policy, batch, grad=False)
+        moved.append((actions[:, -1] - target).abs().amax((-1, -2)))
+        lag.append((actions - actions[:, -1:]).abs().amax((-1, -2)) > epsilon)
+    shift = torch.cat(moved)
+    return {
+        "drift": (shift > epsilon).float().mean().item(),
+        "mean_shift": shift.mean().item(),  # mean inf-norm move of the full depth's executed actions
+        "lag": torch.cat(lag).float().mean(0).tolist(),
+    }
+
+
 def distill_depths(
     policy: AVAPolicy, batches: list[dict], cfg: CalibrateConfig, run: StageRun | None = None, seed: int = 0
 ) -> dict:
-    """cfg.distill_steps Adam steps of mean_k ||a_k - a_K^start||^2 over the executed actions, one of
-    `batches` at a time drawn at random; the targets a_K^start are computed first, without grad.
-    Returns the first and last losses and the mean deviation of each depth from the targets after."""
+    """Up to cfg.distill_steps Adam steps of mean_k ||a_k - a_K^start||^2 over the executed actions, one of
+    the distilled batches at a time drawn at random; the targets a_K^start are computed first, without
+    grad. Every cfg.distill_check_every steps the held-out check frames (split_check_frames) are scored;
+    once their drift exceeds cfg.distill_max_drift the weights of the last check within it are put back
+    and the distillation stops. Returns the losses, the checks, where it stopped and why, and the mean
+    deviation of each depth from the targets after, on the distilled frames."""
     if not batches:
         raise ValueError("calibrate.distill_steps > 0 needs frames to distil on; the loader yielded none")
+    batches, check = split_check_frames(batches)
+    if not batches:
+        raise ValueError("calibrate.distill_steps > 0: every frame fell in the held-out check episodes")
     was_training = policy.training
     policy.eval()  # no dropout: the latents inference will see
     targets = [depth_actions(policy, b, grad=False)[:, -1] for b in batches]
+    check_start = [depth_actions(policy, b, grad=False)[:, -1] for b in check]
     params = trained_parameters(policy)
     optimizer = torch.optim.Adam(params, lr=cfg.distill_lr)
     generator = torch.Generator().manual_seed(seed)
     bar = run.progress(cfg.distill_steps) if run is not None else None
+    checks = [{"step": 0, **_check(policy, check, check_start, cfg.risk_epsilon)}] if check else []
+    kept, kept_step = [p.detach().clone() for p in params], 0
+    stop = "distill_steps reached" if check else "distill_steps reached (no held-out episode to check the drift on)"
     first = last = float("nan")
     try:
         for step in range(1, cfg.distill_steps + 1):
@@ -70,8 +127,25 @@ def distill_depths(
             last = loss.item()
             if bar is not None:
                 bar.update(1)
-            if run is not None and (step % cfg.log_every == 0 or step == cfg.distill_steps):
-                run.log(step, {"distill/loss": last, "distill/grad_norm": grad_norm})
+            checked = bool(check) and (step % cfg.distill_check_every == 0 or step == cfg.distill_steps)
+            logs = {"distill/loss": last, "distill/grad_norm": grad_norm}
+            if checked:
+                policy.model.invalidate_inference_cache()
+                checks.append({"step": step, "loss": last, **_check(policy, check, check_start, cfg.risk_epsilon)})
+                logs |= {"distill/drift": checks[-1]["drift"], "distill/lag_depth1": checks[-1]["lag"][0]}
+            if run is not None and (checked or step % cfg.log_every == 0 or step == cfg.distill_steps):
+                run.log(step, logs)
+            if checked and checks[-1]["drift"] > cfg.distill_max_drift:
+                stop = f"drift {checks[-1]['drift']:.3f} > distill_max_drift {cfg.distill_max_drift:g} at step {step}"
+                break
+            if checked:
+                kept, kept_step = [p.detach().clone() for p in params], step
+        if check:  # back to the last check within budget
+            with torch.no_grad():
+                for p, saved in zip(params, kept):
+                    p.copy_(saved)
+        else:
+            kept_step = cfg.distill_steps
     finally:
         if bar is not None:
             bar.close()
@@ -80,4 +154,15 @@ def distill_depths(
     after = torch.cat(
         [(depth_actions(policy, b, grad=False) - t[:, None]).abs().amax((-1, -2)) for b, t in zip(batches, targets)]
     )  # (N, K) inf-norm deviation of each depth's executed actions from the starting full depth's
-    return {"steps": cfg.distill_steps, "first_loss": first, "last_loss": last, "deviation": after.mean(0).tolist()}
+    return {
+        "steps": kept_step,
+        "max_steps": cfg.distill_steps,
+        "stopped": stop,
+        "max_drift": cfg.distill_max_drift,
+        "n_frames": sum(len(t) for t in targets),
+        "n_check_frames": sum(len(t) for t in check_start),
+        "checks": checks,
+        "first_loss": first,
+        "last_loss": last,
+        "deviation": after.mean(0).tolist(),
+    }
