@@ -407,25 +407,35 @@ def test_calibrate_with_distillation_records_it_and_keeps_the_gate_frames_apart(
 def test_check_frames_are_whole_episodes_held_out_of_the_distillation(dataset):
     from avavla.training.depth_distill import split_check_frames
 
+    # rollout frames: a task's episodes are even (the odd ones are the risk test's); the third of each
+    # task's episodes by rank is held out, so a task with under three is distilled on, never skipped
     batch = {
-        "episode_index": torch.tensor([0, 1, 2, 5, 8, 3]),
-        "observation.state": torch.arange(6.0)[:, None],
-        "task": ["a", "b", "c", "d", "e", "f"],
+        "episode_index": torch.tensor([0, 2, 4, 6, 8, 10, 4, 12, 14, 16]),
+        "observation.state": torch.arange(10.0)[:, None],
+        "task": ["a"] * 7 + ["b"] * 2 + ["c"],
     }
     distilled, check = split_check_frames([batch])
-    assert check[0]["episode_index"].tolist() == [2, 5, 8] and check[0]["task"] == ["c", "d", "e"]
-    assert distilled[0]["episode_index"].tolist() == [0, 1, 3] and distilled[0]["task"] == ["a", "b", "f"]
-    assert distilled[0]["observation.state"].flatten().tolist() == [0.0, 1.0, 5.0]
+    assert check[0]["episode_index"].tolist() == [4, 10, 4] and check[0]["task"] == ["a"] * 3
+    assert distilled[0]["episode_index"].tolist() == [0, 2, 6, 8, 12, 14, 16]
+    assert distilled[0]["observation.state"].flatten().tolist() == [0.0, 1.0, 3.0, 4.0, 7.0, 8.0, 9.0]
     # a dataset's batches carry their episode too: no held-out frame shares an episode with a distilled one
     root, train, _ = dataset
     distilled, check = split_check_frames(list(loader(root, train, batch_size=16)))
     held = {int(e) for b in check for e in torch.as_tensor(b["episode_index"]).flatten()}
     kept = {int(e) for b in distilled for e in torch.as_tensor(b["episode_index"]).flatten()}
-    assert held and kept and not held & kept and all(e % 3 == 2 for e in held)
-    # without an episode index, whole batches are held out (every third)
+    assert held and kept and not held & kept
+    # without an episode index whole batches are held out (every third); when no task has three
+    # episodes, every third episode overall
     plain = [{"x": torch.zeros(2)} for _ in range(6)]
     distilled, check = split_check_frames(plain)
     assert len(distilled) == 4 and len(check) == 2
+    single = [{"episode_index": torch.tensor([i]), "task": [f"t{i}"]} for i in range(3)]
+    distilled, check = split_check_frames(single)
+    assert [b["task"] for b in check] == [["t2"]] and len(distilled) == 2
+    one = [{"episode_index": torch.tensor([5, 5]), "task": ["t", "t"]}] * 3  # one episode: by batch
+    assert [len(part) for part in split_check_frames(one)] == [2, 1]
+    with pytest.raises(TypeError, match="'extra'"):
+        split_check_frames([{**batch, "extra": {"not": "rows"}}])
 
 
 def test_distillation_returns_to_the_last_check_within_the_drift_budget(dataset):
@@ -454,3 +464,33 @@ def test_distillation_returns_to_the_last_check_within_the_drift_budget(dataset)
     assert not all(torch.equal(p, s) for p, s in zip(trained_parameters(policy), start))
     with pytest.raises(ValueError, match="distill_max_drift"):
         CalibrateConfig(distill_max_drift=1.5)
+
+
+def test_distillation_keeps_the_weights_of_the_last_check_before_the_drift_passes_its_budget(dataset, monkeypatch):
+    from avavla.training import depth_distill
+    from avavla.training.depth_distill import distill_depths, trained_parameters
+
+    root, train, _ = dataset
+    batches = list(loader(root, train, batch_size=16))
+    policy = tiny_policy(root)
+    seen = {}  # step -> the weights each check saw
+    drifts = iter([0.0, 0.01, 0.02, 0.2, 0.0])  # checks at steps 0, 10, 20, 30: the one at 30 is over budget
+    real_check = depth_distill._check
+
+    def scripted(policy_, check, start, epsilon):
+        seen[len(seen) * 10] = [p.detach().clone() for p in trained_parameters(policy_)]
+        return {**real_check(policy_, check, start, epsilon), "drift": next(drifts)}
+
+    monkeypatch.setattr(depth_distill, "_check", scripted)
+    cfg = CalibrateConfig(distill_steps=45, distill_lr=1e-3, distill_max_drift=0.05, distill_check_every=10)
+    result = distill_depths(policy, batches, cfg, seed=0)
+    assert [c["step"] for c in result["checks"]] == [0, 10, 20, 30] and result["steps"] == 20
+    assert "at step 30; kept step 20" in result["stopped"]
+    assert all(torch.equal(p, s) for p, s in zip(trained_parameters(policy), seen[20]))
+    assert not all(torch.equal(p, s) for p, s in zip(trained_parameters(policy), seen[30]))
+    # no frames to check on: a drift budget cannot be kept, so it says so instead of distilling unchecked
+    monkeypatch.setattr(depth_distill, "split_check_frames", lambda b: (b, []))
+    with pytest.raises(ValueError, match="distill_max_drift=0.05 needs frames held out"):
+        distill_depths(tiny_policy(root), batches, cfg, seed=0)
+    cfg = CalibrateConfig(distill_steps=5, distill_lr=1e-3, distill_max_drift=1.0)
+    assert distill_depths(tiny_policy(root), batches, cfg, seed=0)["steps"] == 5

@@ -2,7 +2,8 @@
 
 The frames are held-out demonstration episodes (calibrate.frames "demos") or the policy's own
 closed-loop states (frames "rollouts", training/calibration_frames.py). With calibrate.distill_steps
-the early depths are first distilled onto the full depth on the gate's frames (training/depth_distill.py).
+the early depths are first distilled onto the full depth on the gate's frames, stopping once the full
+depth drifts on held-out episodes of them (calibrate.distill_max_drift; training/depth_distill.py).
 
 1. Trace: unroll K = max_steps reasoning iterations with mean u (as inference does) and score the
    decision quality of every latent z_1..z_K: minus the action error against the demonstration,

@@ -330,9 +330,9 @@ class CalibrateConfig:
     distill_lr: float = 1e-4  # its learning rate
     # the distillation stops, and returns to its last check within budget, once the full depth's executed
     # actions moved by more than risk_epsilon on a larger share than this of held-out frames (one in three
-    # of the gate's episodes, not distilled on), so exits stay within 2 risk_epsilon of the starting policy
-    # with probability >= 1 - risk_delta - this; 1.0: never stop early (issue 9: 400 steps cost one RL
-    # policy 11 points at full depth, another 3)
+    # of each task's gate episodes, not distilled on), so an exit's action lies within 2 risk_epsilon of the
+    # starting policy's except with probability about risk_delta + this (the share is an estimate, not a
+    # bound); 1.0: never stop early (issue 9: 400 steps cost one RL policy 11 points at full depth, another 3)
     distill_max_drift: float = 0.05
     distill_check_every: int = 25  # steps between those checks
 

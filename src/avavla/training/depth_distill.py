@@ -11,7 +11,7 @@ trained. The targets are that policy's own decisions, not demonstrations, so wha
 Stage 3 is what the early depths are taught; the full depth is in the loss too, but it moves on
 states it was not fitted on: with 400 steps its closed-loop success fell 3.0 and 11.0 points on two
 RL policies, with 100 steps the second held (docs/results.md, "Exit on the RL policy"). So one episode
-in three of the gate's frames is held out of the distillation, and every `distill_check_every` steps
+in three of each task's gate frames is held out of the distillation, and every `distill_check_every` steps
 the share of those frames whose full-depth executed actions moved by more than risk_epsilon from the
 starting policy's is measured; past `distill_max_drift` the distillation returns to its last check
 within budget and stops. The encoder stays frozen (its tokens are computed without grad); the
@@ -20,6 +20,7 @@ reasoning modules and the action head are tuned; the exit gate and the critic ar
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from avavla.policy import AVAPolicy
@@ -49,35 +50,68 @@ def trained_parameters(policy: AVAPolicy) -> list[torch.nn.Parameter]:
 
 
 def split_check_frames(batches: list[dict], every: int = CHECK_EVERY) -> tuple[list[dict], list[dict]]:
-    """(distilled, check): the rows of episodes with episode_index % every == every - 1 are held out to
-    watch the full depth drift; batches without an episode index hold out every `every`-th batch."""
-    distilled: list[dict] = []
-    check: list[dict] = []
-    for i, batch in enumerate(batches):
-        if "episode_index" not in batch:
-            (check if i % every == every - 1 else distilled).append(batch)
-            continue
-        held = torch.as_tensor(batch["episode_index"]).reshape(-1) % every == every - 1
-        for rows, out in ((~held, distilled), (held, check)):
-            if rows.any():
-                out.append(_rows(batch, rows))
-    return distilled, check
+    """(distilled, check): within each task, every `every`-th of its episodes (ranked by episode index,
+    so no task is all held out or all kept) is held out to watch the full depth drift; where that leaves
+    either side empty (no task has `every` episodes), every `every`-th episode overall; without episode
+    indices, or with a single episode, every `every`-th batch."""
+    by_batch = (
+        [b for i, b in enumerate(batches) if i % every != every - 1],
+        [b for i, b in enumerate(batches) if i % every == every - 1],
+    )
+    if not all("episode_index" in b for b in batches):
+        return by_batch
+    for per_task in (True, False):
+        key = _tasks if per_task else lambda b: [""] * len(_episodes(b))
+        episodes: dict[str, set[int]] = {}
+        for batch in batches:
+            for task, episode in zip(key(batch), _episodes(batch).tolist()):
+                episodes.setdefault(task, set()).add(episode)
+        held_out = {(t, e) for t, eps in episodes.items() for r, e in enumerate(sorted(eps)) if r % every == every - 1}
+        distilled: list[dict] = []
+        check: list[dict] = []
+        for batch in batches:
+            held = torch.tensor([pair in held_out for pair in zip(key(batch), _episodes(batch).tolist())])
+            for rows, out in ((~held, distilled), (held, check)):
+                if rows.any():
+                    out.append(_rows(batch, rows))
+        if distilled and check:
+            return distilled, check
+    return by_batch
+
+
+def _episodes(batch: dict) -> torch.Tensor:
+    return torch.as_tensor(batch["episode_index"]).reshape(-1)
+
+
+def _tasks(batch: dict) -> list[str]:
+    """Each row's task: its task_index where the batch carries one (datasets), else its instruction."""
+    if "task_index" in batch:
+        return [f"#{int(t)}" for t in torch.as_tensor(batch["task_index"]).reshape(-1)]
+    task = batch.get("task")
+    return [str(t) for t in task] if isinstance(task, list | tuple) else [""] * len(_episodes(batch))
 
 
 def _rows(batch: dict, rows: torch.Tensor) -> dict:
     picked = rows.nonzero().flatten().tolist()
-    return {
-        k: v[rows] if isinstance(v, torch.Tensor) else [v[i] for i in picked] if isinstance(v, list) else v
-        for k, v in batch.items()
-    }
+    out = {}
+    for k, v in batch.items():
+        if isinstance(v, torch.Tensor | np.ndarray):
+            out[k] = v[rows.numpy()] if isinstance(v, np.ndarray) else v[rows]
+        elif isinstance(v, list | tuple):
+            out[k] = [v[i] for i in picked]
+        else:
+            raise TypeError(f"cannot split batch field {k!r} of type {type(v).__name__} by rows")
+    return out
 
 
 def _check(policy: AVAPolicy, batches: list[dict], start: list[torch.Tensor], epsilon: float) -> dict:
     """On held-out frames: the share whose full-depth executed actions moved by more than epsilon from
     the starting policy's ("drift"), and the share of each depth's that lie further than epsilon from
-    the current full depth's (the exits the gate would have to refuse). With the gate's certificate
-    P(||a_exit - a_full|| > eps) <= delta, a drift share d gives P(||a_exit - a_start|| > 2 eps) <= delta + d
-    against the policy Stage 4 started from."""
+    the current full depth's (the exits the gate would have to refuse). By the triangle inequality and a
+    union bound, an exit within epsilon of the current full depth (the gate's certificate: probability
+    >= 1 - delta, at confidence 1 - risk_confidence) is within 2 epsilon of the starting policy's action
+    except with probability <= delta + p_drift. The drift share estimates p_drift on the held-out
+    episodes (a point estimate over correlated frames of the same state distribution, not a bound)."""
     moved, lag = [], []
     for batch, target in zip(batches, start):
         actions = depth_actions(policy, batch, grad=False)
@@ -103,8 +137,12 @@ def distill_depths(
     if not batches:
         raise ValueError("calibrate.distill_steps > 0 needs frames to distil on; the loader yielded none")
     batches, check = split_check_frames(batches)
-    if not batches:
-        raise ValueError("calibrate.distill_steps > 0: every frame fell in the held-out check episodes")
+    if not check and cfg.distill_max_drift < 1.0:
+        raise ValueError(
+            f"calibrate.distill_max_drift={cfg.distill_max_drift:g} needs frames held out to check the drift on, "
+            f"but the gate's {len(batches)} batch(es) leave none: use more frames (calibrate.max_batches, "
+            "calibrate.rollout_episodes) or calibrate.distill_max_drift=1 to distil without the check"
+        )
     was_training = policy.training
     policy.eval()  # no dropout: the latents inference will see
     targets = [depth_actions(policy, b, grad=False)[:, -1] for b in batches]
@@ -136,7 +174,10 @@ def distill_depths(
             if run is not None and (checked or step % cfg.log_every == 0 or step == cfg.distill_steps):
                 run.log(step, logs)
             if checked and checks[-1]["drift"] > cfg.distill_max_drift:
-                stop = f"drift {checks[-1]['drift']:.3f} > distill_max_drift {cfg.distill_max_drift:g} at step {step}"
+                stop = (
+                    f"drift {checks[-1]['drift']:.3f} > distill_max_drift {cfg.distill_max_drift:g} at step {step}; "
+                    f"kept step {kept_step}"
+                )
                 break
             if checked:
                 kept, kept_step = [p.detach().clone() for p in params], step
