@@ -54,29 +54,32 @@ def split_check_frames(batches: list[dict], every: int = CHECK_EVERY) -> tuple[l
     so no task is all held out or all kept) is held out to watch the full depth drift; where that leaves
     either side empty (no task has `every` episodes), every `every`-th episode overall; without episode
     indices, or with a single episode, every `every`-th batch."""
-    by_batch = (
+    if all("episode_index" in b for b in batches):
+        for key in (_tasks, lambda b: [""] * len(_episodes(b))):  # per task, then over all episodes
+            distilled, check = _split_episodes(batches, key, every)
+            if distilled and check:
+                return distilled, check
+    return (
         [b for i, b in enumerate(batches) if i % every != every - 1],
         [b for i, b in enumerate(batches) if i % every == every - 1],
     )
-    if not all("episode_index" in b for b in batches):
-        return by_batch
-    for per_task in (True, False):
-        key = _tasks if per_task else lambda b: [""] * len(_episodes(b))
-        episodes: dict[str, set[int]] = {}
-        for batch in batches:
-            for task, episode in zip(key(batch), _episodes(batch).tolist()):
-                episodes.setdefault(task, set()).add(episode)
-        held_out = {(t, e) for t, eps in episodes.items() for r, e in enumerate(sorted(eps)) if r % every == every - 1}
-        distilled: list[dict] = []
-        check: list[dict] = []
-        for batch in batches:
-            held = torch.tensor([pair in held_out for pair in zip(key(batch), _episodes(batch).tolist())])
-            for rows, out in ((~held, distilled), (held, check)):
-                if rows.any():
-                    out.append(_rows(batch, rows))
-        if distilled and check:
-            return distilled, check
-    return by_batch
+
+
+def _split_episodes(batches: list[dict], key, every: int) -> tuple[list[dict], list[dict]]:
+    """Hold out the rows of every `every`-th episode (by index) of each group `key` puts rows in."""
+    episodes: dict[str, set[int]] = {}
+    for batch in batches:
+        for group, episode in zip(key(batch), _episodes(batch).tolist()):
+            episodes.setdefault(group, set()).add(episode)
+    held_out = {(g, e) for g, eps in episodes.items() for r, e in enumerate(sorted(eps)) if r % every == every - 1}
+    distilled: list[dict] = []
+    check: list[dict] = []
+    for batch in batches:
+        held = torch.tensor([pair in held_out for pair in zip(key(batch), _episodes(batch).tolist())])
+        for rows, out in ((~held, distilled), (held, check)):
+            if rows.any():
+                out.append(_rows(batch, rows))
+    return distilled, check
 
 
 def _episodes(batch: dict) -> torch.Tensor:
@@ -167,8 +170,7 @@ def distill_depths(
                 bar.update(1)
             checked = bool(check) and (step % cfg.distill_check_every == 0 or step == cfg.distill_steps)
             logs = {"distill/loss": last, "distill/grad_norm": grad_norm}
-            if checked:
-                policy.model.invalidate_inference_cache()
+            if checked:  # depth_actions unrolls the model itself: no inference cache to refresh
                 checks.append({"step": step, "loss": last, **_check(policy, check, check_start, cfg.risk_epsilon)})
                 logs |= {"distill/drift": checks[-1]["drift"], "distill/lag_depth1": checks[-1]["lag"][0]}
             if run is not None and (checked or step % cfg.log_every == 0 or step == cfg.distill_steps):
@@ -178,14 +180,13 @@ def distill_depths(
                     f"drift {checks[-1]['drift']:.3f} > distill_max_drift {cfg.distill_max_drift:g} at step {step}; "
                     f"kept step {kept_step}"
                 )
+                with torch.no_grad():  # back to the last check within budget
+                    for p, saved in zip(params, kept):
+                        p.copy_(saved)
                 break
             if checked:
                 kept, kept_step = [p.detach().clone() for p in params], step
-        if check:  # back to the last check within budget
-            with torch.no_grad():
-                for p, saved in zip(params, kept):
-                    p.copy_(saved)
-        else:
+        if not check:
             kept_step = cfg.distill_steps
     finally:
         if bar is not None:
