@@ -89,6 +89,9 @@ class AVAConfig:
     keypoints: int = 0
     vision_pos: str = "learned"  # "learned": an embedding per (camera, token position); "none": order-invariant
     readout: str = "flatten"  # pooled o~ for init/head/critic: "flatten" (position-indexed) or "mean"
+    # "flatten" only: each token is first projected to this width (one map shared by every position), so the
+    # read-out is D x r + n_tokens x r x D parameters, not n_tokens x D x D; 0 flattens the full token width
+    readout_token_dim: int = 0
     vocab_size: int = 4096  # hash buckets of the built-in word tokenizer
     max_text_tokens: int = 16  # instruction tokens kept (longer instructions are truncated)
     text_layers: int = 1  # transformer layers of the built-in instruction encoder
@@ -160,6 +163,13 @@ class AVAConfig:
             lookup("vision_pos", self.vision_pos, dict.fromkeys(VISION_POS))
         if self.readout not in READOUTS:
             lookup("readout", self.readout, dict.fromkeys(READOUTS))
+        if self.readout_token_dim < 0:
+            raise ValueError(f"readout_token_dim={self.readout_token_dim} must be >= 0 (0: flatten the full width)")
+        if self.readout_token_dim and self.readout != "flatten":
+            raise ValueError(
+                f"readout_token_dim={self.readout_token_dim} projects the tokens of the flatten read-out, "
+                f"but readout={self.readout!r}; set readout='flatten' or readout_token_dim=0"
+            )
         if self.dtype not in ("float32", "bfloat16", "float16"):
             raise ValueError(f"dtype={self.dtype!r}; expected 'float32', 'bfloat16' or 'float16'")
         if self.keypoints < 0:

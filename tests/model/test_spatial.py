@@ -38,11 +38,14 @@ def _encode(policy, obs, permute: bool):
         ("learned", "mean", False),
         ("none", "flatten", False),
         ("learned", "flatten", False),
+        ("learned", "flatten-8", False),  # each token projected to 8 wide before flattening
     ],
 )
 def test_token_order_reaches_the_action(vision_pos, readout, invariant):
     torch.manual_seed(0)
-    policy = AVAPolicy(AVAConfig.preset("tiny", vision_pos=vision_pos, readout=readout)).eval()
+    readout, _, width = readout.partition("-")
+    cfg = AVAConfig.preset("tiny", vision_pos=vision_pos, readout=readout, readout_token_dim=int(width or 0))
+    policy = AVAPolicy(cfg).eval()
     with torch.no_grad():  # a trained size: at init (std 0.02) attention is near uniform and moves little
         policy.model.encoder.camera_embed.normal_(std=1.0)
     obs = fake_obs(policy.config, 2)
@@ -65,6 +68,26 @@ def test_flatten_readout_sees_every_camera_and_the_state():
         changed = dict(obs)
         changed[key] = obs[key][::-1].copy()  # swap the two samples' values of this input only
         assert (_encode(policy, changed, permute=False)[0] - base).abs().max() > 1e-4, key
+
+
+def test_projected_readout_has_the_parameters_it_states():
+    full = AVAPolicy(AVAConfig.preset("tiny", cameras=("corner2", "behindGripper"))).model.encoder
+    small = AVAPolicy(AVAConfig.preset("tiny", cameras=("corner2", "behindGripper"), readout_token_dim=4)).model.encoder
+    D, r = full.cfg.d_model, 4
+    n_in = full.readout[0].in_features // D  # 2 cameras x tokens, the state, the text's mean (no history in tiny)
+    assert n_in == 2 * full.cfg.vision_tokens_side**2 + 2
+    count = sum(p.numel() for m in (small.readout_token, small.readout) for p in m.parameters())
+    assert count == (D * r + r) + (n_in * r * D + D) + 2 * D  # token map, flattened map, LayerNorm
+    assert full.readout_token is None and count < sum(p.numel() for p in full.readout.parameters()) / 4
+
+
+@pytest.mark.parametrize(
+    "fields,match",
+    [(dict(readout_token_dim=-1), "must be >= 0"), (dict(readout="mean", readout_token_dim=8), "readout='flatten'")],
+)
+def test_bad_readout_widths_say_what_is_expected(fields, match):
+    with pytest.raises(ValueError, match=match):
+        AVAConfig.preset("tiny", **fields)
 
 
 def test_old_checkpoints_load_with_the_read_out_they_were_trained_with(tmp_path):

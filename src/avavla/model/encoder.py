@@ -58,9 +58,12 @@ class MultimodalEncoder(nn.Module):
         nn.init.normal_(self.type_embed, std=0.02)
         if cfg.readout == "flatten":  # every vision token, the state and history tokens in place, the text's mean
             n_in = len(cfg.cameras) * n_vision + 1 + (self.history_proj is not None) + 1
-            self.readout = nn.Sequential(nn.Linear(n_in * D, D), nn.LayerNorm(D))
+            r = cfg.readout_token_dim or D
+            # (B, n_in, D) -> (B, n_in, r) per token -> flattened in order -> (B, D)
+            self.readout_token = nn.Linear(D, r) if cfg.readout_token_dim else None
+            self.readout = nn.Sequential(nn.Linear(n_in * r, D), nn.LayerNorm(D))
         else:
-            self.readout = None
+            self.readout_token = self.readout = None
         self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
 
     def train(self, mode: bool = True):
@@ -118,4 +121,6 @@ class MultimodalEncoder(nn.Module):
         w = text_valid.unsqueeze(-1).to(text.dtype)
         text_mean = (text * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp_min(1.0)  # (B, 1, D)
         ordered = torch.cat([*parts[:n_images], *parts[n_images + 1 :], text_mean], dim=1)  # (B, n_in, D)
+        if self.readout_token is not None:
+            ordered = self.readout_token(ordered)  # (B, n_in, r)
         return self.readout(ordered.flatten(1))  # (B, D)
