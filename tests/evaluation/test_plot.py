@@ -5,7 +5,15 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from avavla.evaluation.plot import cli_main, curves_title, numeric_series, panels, read_log, rolling_mean  # noqa: E402
+from avavla.evaluation.plot import (  # noqa: E402
+    _read_eval,
+    cli_main,
+    curves_title,
+    numeric_series,
+    panels,
+    read_log,
+    rolling_mean,
+)
 
 
 def write_run(run):
@@ -89,6 +97,25 @@ def test_plot_draws_the_frontier_of_evaluations_that_report_reasoning(tmp_path):
     (tmp_path / "plots" / "frontier.png").unlink()
     assert cli_main([str(tmp_path), "--evals", folders[0], folders[2]]) == 0  # one point: no frontier drawn
     assert not (tmp_path / "plots" / "frontier.png").exists()
+
+
+def test_joined_evaluations_pool_episodes_and_weight_reasoning_by_control_steps(tmp_path):
+    folders = []
+    for seed, ok, steps, calls in ((0, [True, False], 1.0, 30), (1, [True, True], 4.0, 10)):
+        folder = tmp_path / f"set{seed}"
+        folder.mkdir()
+        info = {"per_task": {"reach-v3": {"successes": ok, "seeds": [10_000 + 2 * seed, 10_001 + 2 * seed]}}}
+        info["ava"] = {"mean_reasoning_steps": steps, "reasoning_unit": "iterations", "control_steps": calls}
+        (folder / "eval_info.json").write_text(json.dumps(info))
+        folders.append(str(folder))
+    label, info = _read_eval("gate=" + "+".join(folders))
+    assert label == "gate" and info["per_task"]["reach-v3"]["successes"] == [True, False, True, True]
+    assert info["per_task"]["reach-v3"]["pc_success"] == 75.0
+    assert info["ava"]["mean_reasoning_steps"] == (30 * 1.0 + 10 * 4.0) / 40 and info["ava"]["control_steps"] == 40
+    with pytest.raises(ValueError, match="repeat episode seeds"):
+        _read_eval(f"twice={folders[0]}+{folders[0]}")
+    with pytest.raises(ValueError, match=r"LABEL=DIR\[\+DIR"):
+        _read_eval(f"gate={folders[0]}+{tmp_path / 'missing'}")
 
 
 def test_per_task_success_rates_share_one_panel_as_rolling_means(tmp_path):

@@ -8,6 +8,8 @@ Writes into RUN_DIR/plots/:
 `--evals LABEL=DIR ...` adds `success.png`: success per task of several `avavla eval` folders, and
 `frontier.png` where two or more of them report reasoning (AVA-VLA, CoT): overall success (95%
 Wilson bars) against mean reasoning per control step, e.g. one `avavla eval --tau T` per threshold.
+`LABEL=DIR_A+DIR_B` pools evaluations of other episode seeds (`--seed 0`, `--seed 1`) into one bar / point,
+as `avavla compare` does.
 Needs matplotlib (`pip install 'avavla[plot]'`).
 """
 
@@ -191,6 +193,7 @@ def plot_frontier(plt, evals: list[tuple[str, dict]], out: Path, name: str = "fr
     )
     for i, (label, x, y, *_) in enumerate(points):  # neighbours' labels alternate above and below
         ax.annotate(label, (x, y), textcoords="offset points", xytext=(4, 5 if i % 2 == 0 else -11), fontsize=7)
+    ax.margins(x=0.12)  # room for the last point's label
     ax.set_xlabel(f"mean reasoning {unit} per control step")
     ax.set_ylabel("success (%, 95% Wilson)")
     ax.set_title("success against reasoning", fontsize=9)
@@ -222,11 +225,45 @@ def plot_run(run_dir: str | Path, evals: list[tuple[str, dict]] | None = None) -
 
 
 def _read_eval(spec: str) -> tuple[str, dict]:
-    label, sep, folder = spec.partition("=")
-    path = Path(folder) / "eval_info.json"
-    if not sep or not path.is_file():
-        raise ValueError(f"--evals {spec!r}: expected LABEL=DIR with DIR/eval_info.json")
-    return label, json.loads(path.read_text())
+    label, sep, folders = spec.partition("=")
+    paths = [Path(d) / "eval_info.json" for d in folders.split("+") if d]
+    if not sep or not label or not paths or not all(p.is_file() for p in paths):
+        raise ValueError(f"--evals {spec!r}: expected LABEL=DIR[+DIR...] with DIR/eval_info.json in each")
+    infos = [json.loads(p.read_text()) for p in paths]
+    return label, infos[0] if len(infos) == 1 else join_evals(label, infos)
+
+
+def join_evals(label: str, infos: list[dict]) -> dict:
+    """One eval_info (the dict form) pooling evaluations of disjoint episode seeds: episodes per task
+    concatenated, reasoning per control step weighted by each evaluation's control steps."""
+    per_task: dict[str, dict] = {}
+    for info in infos:
+        for task, res in task_metrics(info).items():
+            if "successes" not in res:
+                raise ValueError(f"--evals {label!r}: {task} lists no episodes, so it cannot be pooled")
+            into = per_task.setdefault(task, {"successes": [], "seeds": []})
+            seeds = [int(s) for s in res.get("seeds", [])]
+            if set(seeds) & set(into["seeds"]):
+                raise ValueError(
+                    f"--evals {label!r}: the folders joined with '+' repeat episode seeds of {task}; "
+                    "join evaluations of other episode seeds (e.g. --seed 0 and --seed 1)"
+                )
+            into["successes"] += [bool(v) for v in res["successes"]]
+            into["seeds"] += seeds
+    for res in per_task.values():
+        res["pc_success"] = success_summary(res["successes"])["pc_success"]
+    joined: dict = {"per_task": per_task}
+    reports = [r for r in map(reasoning_report, infos) if r is not None]
+    if len(reports) == len(infos):
+        weights = [max(int(r.get("control_steps") or 0), 1) for r in reports]
+        steps = sum(w * float(r["mean_reasoning_steps"]) for w, r in zip(weights, reports))
+        unit = reports[0].get("reasoning_unit", "iterations")
+        joined["ava"] = {
+            "mean_reasoning_steps": steps / sum(weights),
+            "control_steps": sum(weights),
+            "reasoning_unit": unit,
+        }
+    return joined
 
 
 def cli_main(argv: list[str]) -> int:
@@ -234,7 +271,13 @@ def cli_main(argv: list[str]) -> int:
         prog="avavla plot", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("run_dir", help="an `avavla train --out` folder (plots go to RUN_DIR/plots)")
-    p.add_argument("--evals", nargs="*", default=[], metavar="LABEL=DIR", help="eval folders to plot per task")
+    p.add_argument(
+        "--evals",
+        nargs="*",
+        default=[],
+        metavar="LABEL=DIR",
+        help="eval folders to plot per task (+ pools folders of other episode seeds)",
+    )
     args = p.parse_args(argv)
     try:
         paths = plot_run(args.run_dir, [_read_eval(s) for s in args.evals])
