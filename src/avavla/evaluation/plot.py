@@ -23,6 +23,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+from avavla.evaluation.compare import Run, load_run, mean_reasoning
 from avavla.evaluation.schema import reasoning_report, success_summary, task_metrics
 
 # metrics whose panels come first when a stage logs them (the rest follow in log order)
@@ -226,42 +227,40 @@ def plot_run(run_dir: str | Path, evals: list[tuple[str, dict]] | None = None) -
 
 def _read_eval(spec: str) -> tuple[str, dict]:
     label, sep, folders = spec.partition("=")
-    paths = [Path(d) / "eval_info.json" for d in folders.split("+") if d]
-    if not sep or not label or not paths or not all(p.is_file() for p in paths):
+    dirs = [d for d in folders.split("+") if d]
+    if not sep or not label or not dirs or not all((Path(d) / "eval_info.json").is_file() for d in dirs):
         raise ValueError(f"--evals {spec!r}: expected LABEL=DIR[+DIR...] with DIR/eval_info.json in each")
-    infos = [json.loads(p.read_text()) for p in paths]
-    return label, infos[0] if len(infos) == 1 else join_evals(label, infos)
+    if len(dirs) == 1:
+        return label, json.loads((Path(dirs[0]) / "eval_info.json").read_text())
+    return label, join_evals(label, [load_run(d) for d in dirs])
 
 
-def join_evals(label: str, infos: list[dict]) -> dict:
+def join_evals(label: str, runs: list[Run]) -> dict:
     """One eval_info (the dict form) pooling evaluations of disjoint episode seeds: episodes per task
-    concatenated, reasoning per control step weighted by each evaluation's control steps."""
+    concatenated, reasoning per control step weighted by each evaluation's control steps (compare's rule)."""
+    episodes: dict[tuple[str, int], int] = {}
+    for run in runs:
+        if episodes.keys() & run.episodes.keys():
+            raise ValueError(
+                f"--evals {label!r}: the folders joined with '+' repeat episode seeds ({run.path}); "
+                "join evaluations of other episode seeds (e.g. --seed 0 and --seed 1)"
+            )
+        episodes |= run.episodes
     per_task: dict[str, dict] = {}
-    for info in infos:
-        for task, res in task_metrics(info).items():
-            if "successes" not in res:
-                raise ValueError(f"--evals {label!r}: {task} lists no episodes, so it cannot be pooled")
-            into = per_task.setdefault(task, {"successes": [], "seeds": []})
-            seeds = [int(s) for s in res.get("seeds", [])]
-            if set(seeds) & set(into["seeds"]):
-                raise ValueError(
-                    f"--evals {label!r}: the folders joined with '+' repeat episode seeds of {task}; "
-                    "join evaluations of other episode seeds (e.g. --seed 0 and --seed 1)"
-                )
-            into["successes"] += [bool(v) for v in res["successes"]]
-            into["seeds"] += seeds
+    for (task, seed), ok in episodes.items():
+        into = per_task.setdefault(task, {"successes": [], "seeds": []})
+        into["successes"].append(bool(ok))
+        into["seeds"].append(seed)
     for res in per_task.values():
         res["pc_success"] = success_summary(res["successes"])["pc_success"]
     joined: dict = {"per_task": per_task}
-    reports = [r for r in map(reasoning_report, infos) if r is not None]
-    if len(reports) == len(infos):
-        weights = [max(int(r.get("control_steps") or 0), 1) for r in reports]
-        steps = sum(w * float(r["mean_reasoning_steps"]) for w, r in zip(weights, reports))
-        unit = reports[0].get("reasoning_unit", "iterations")
+    steps = mean_reasoning(runs)
+    if steps is not None:
+        told = [r.reasoning or {} for r in runs]
         joined["ava"] = {
-            "mean_reasoning_steps": steps / sum(weights),
-            "control_steps": sum(weights),
-            "reasoning_unit": unit,
+            "mean_reasoning_steps": steps,
+            "control_steps": sum(max(int(a.get("control_steps") or 0), 1) for a in told),
+            "reasoning_unit": told[0].get("reasoning_unit", "iterations"),
         }
     return joined
 
