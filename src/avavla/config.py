@@ -40,6 +40,7 @@ SIZE_LIMITS = {
     "update_dim": 65536,
     "reasoning_width": 65536,
     "gate_hidden": 65536,
+    "exit_adapter_hidden": 65536,
     "head_hidden": 65536,
     "critic_hidden": 65536,
     "cnn_channels": 65536,
@@ -113,6 +114,10 @@ class AVAConfig:
     max_steps: int = 6  # K_max: iterations when the gate never fires
     train_steps: int = 6  # iterations unrolled in BC / warmup (= max_steps: every exit depth is trained)
     deep_supervision: bool = True  # action loss at every iteration, so any exit depth acts well
+    # per-depth correction of the latent an early exit decodes (model/exit_adapter.py; hidden width, 0: none).
+    # Identity at max_steps, so the full depth's action never depends on it; Stage 4 adds and trains it
+    # (calibrate.distill_adapter) where the early depths lag the full depth
+    exit_adapter_hidden: int = 0
 
     # --- action head pi_psi and critic
     action_head: str = "l1"  # "l1" regression, "gaussian" (PPO), "bins" (paper main text softmax)
@@ -163,6 +168,11 @@ class AVAConfig:
             lookup("vision_pos", self.vision_pos, dict.fromkeys(VISION_POS))
         if self.readout not in READOUTS:
             lookup("readout", self.readout, dict.fromkeys(READOUTS))
+        if self.exit_adapter_hidden < 0:
+            raise ValueError(
+                f"exit_adapter_hidden={self.exit_adapter_hidden} must be >= 0 "
+                "(0: early exits decode their latent as is)"
+            )
         if self.readout_token_dim < 0:
             raise ValueError(f"readout_token_dim={self.readout_token_dim} must be >= 0 (0: flatten the full width)")
         if self.readout_token_dim and self.readout != "flatten":

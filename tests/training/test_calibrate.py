@@ -494,3 +494,29 @@ def test_distillation_keeps_the_weights_of_the_last_check_before_the_drift_passe
         distill_depths(tiny_policy(root), batches, cfg, seed=0)
     cfg = CalibrateConfig(distill_steps=5, distill_lr=1e-3, distill_max_drift=1.0)
     assert distill_depths(tiny_policy(root), batches, cfg, seed=0)["steps"] == 5
+
+
+def test_distilling_into_an_exit_adapter_leaves_the_full_depth_and_shared_weights_untouched(dataset, tmp_path):
+    from avavla.training.depth_distill import depth_actions, distill_depths
+
+    root, train, _ = dataset
+    batches = list(loader(root, train, batch_size=16))[:3]
+    policy = tiny_policy(root)
+    shared = {n: p.detach().clone() for n, p in policy.model.named_parameters()}
+    start = [depth_actions(policy, b, grad=False) for b in batches]
+    before = torch.cat([(a - a[:, -1:]).abs().amax((-1, -2)) for a in start]).mean(0)
+    cfg = CalibrateConfig(distill_steps=60, distill_lr=3e-3, distill_adapter=16, distill_check_every=20)
+    result = distill_depths(policy, batches, cfg, seed=0)
+    assert result["steps"] == 60 and result["adapter"] == 16 and policy.config.exit_adapter_hidden == 16
+    assert all(c["drift"] == c["mean_shift"] == 0.0 for c in result["checks"])  # the full depth cannot move
+    after = torch.tensor(result["deviation"])
+    assert after[0] < 0.5 * before[0] and after[-1] < 1e-6  # float noise of a rebuilt inference cache, no more
+    assert all(torch.equal(p, shared[n]) for n, p in policy.model.named_parameters() if n in shared)
+    for b, a in zip(batches, start):
+        assert torch.allclose(depth_actions(policy, b, grad=False)[:, -1], a[:, -1], atol=1e-6, rtol=0)
+    policy.save_pretrained(tmp_path / "p")  # the adapter is part of the saved policy
+    loaded = AVAPolicy.from_pretrained(tmp_path / "p")
+    a, b = (depth_actions(p, batches[0], grad=False) for p in (loaded, policy))
+    assert torch.allclose(a, b, atol=1e-6)
+    with pytest.raises(ValueError, match="distill_adapter=8"):
+        CalibrateConfig(distill_adapter=8)  # without distillation steps there is nothing to train it

@@ -28,6 +28,7 @@ from avavla.model.early_exit import (
     run_synchronous,
 )
 from avavla.model.encoder import EncodedObs, MultimodalEncoder
+from avavla.model.exit_adapter import ExitAdapter
 from avavla.model.exit_gate import ExitGate
 from avavla.model.fused import FusedReasoner
 from avavla.model.reasoning_policy import ReasoningPolicy, gaussian_entropy, gaussian_log_prob
@@ -96,6 +97,7 @@ class AVAModel(nn.Module):
         self.exit_gate = ExitGate(cfg)
         self.action_head = ActionHead(cfg)
         self.critic = Critic(cfg)
+        self.exit_adapter = ExitAdapter(cfg) if cfg.exit_adapter_hidden else None
         self._fused = FusedReasoner(self)  # prepared inference weights, rebuilt when parameters change
         self.register_load_state_dict_post_hook(lambda module, keys: module._fused.invalidate())
 
@@ -166,6 +168,25 @@ class AVAModel(nn.Module):
 
     def act(self, z: torch.Tensor, ctx: ReasoningContext) -> ActionOutput:
         return self.action_head(z, ctx.obs.pooled)
+
+    def exit_latent(self, z: torch.Tensor, depth: int) -> torch.Tensor:
+        """The latent the action head decodes for samples exiting after `depth` iterations: z itself, or
+        with an exit adapter (cfg.exit_adapter_hidden) its per-depth correction (model/exit_adapter.py)."""
+        return z if self.exit_adapter is None else self.exit_adapter(z, depth)
+
+    def add_exit_adapter(self, hidden: int, generator: torch.Generator | None = None) -> None:
+        """Give the model an identity-initialised exit adapter of this hidden width (Stage 4's
+        calibrate.distill_adapter), on the model's device; cfg gains exit_adapter_hidden."""
+        if self.exit_adapter is not None:
+            if self.cfg.exit_adapter_hidden != hidden:
+                raise ValueError(
+                    f"the model already has an exit adapter of hidden width {self.cfg.exit_adapter_hidden}, "
+                    f"not {hidden}; distil with calibrate.distill_adapter={self.cfg.exit_adapter_hidden}"
+                )
+            return
+        self.cfg = self.cfg.with_overrides({"exit_adapter_hidden": int(hidden)})
+        ref = self.action_head.trunk[0].weight
+        self.exit_adapter = ExitAdapter(self.cfg, generator).to(device=ref.device, dtype=ref.dtype)
 
     def decode(self, z: torch.Tensor, ctx: ReasoningContext) -> torch.Tensor:
         """The action head's deterministic chunk (B, H, A) in normalised space (fused without autograd)."""

@@ -89,7 +89,7 @@ def run_synchronous(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | N
         if running == 0:
             break
     depth = torch.tensor(rec.steps, device=z.device)
-    final = torch.stack(history, 1)[torch.arange(B, device=z.device), depth - 1]  # (B, Dz)
+    final = exit_rows(it, torch.stack(history, 1)[torch.arange(B, device=z.device), depth - 1], rec.steps)  # (B, Dz)
     rec.exited.append((None, final))
     result = rec.result()
     result.exit_scores = result.exit_scores.masked_fill(
@@ -98,6 +98,23 @@ def run_synchronous(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | N
     if on_exit is not None:
         on_exit(torch.arange(B, device=z.device), final, it.act(final, c), list(rec.steps))
     return result
+
+
+def exit_rows(it, z: torch.Tensor, depths: list[int]) -> torch.Tensor:
+    """Each row of z (B, Dz) as decoded at the depth it exited after (it.exit_latent; the identity
+    without an exit adapter)."""
+    if not it.adapts:
+        return z
+    out = None
+    for d in sorted(set(depths)):
+        rows = [i for i, s in enumerate(depths) if s == d]
+        if len(rows) == len(depths):
+            return it.exit_latent(z, d)
+        idx = torch.tensor(rows, device=z.device)
+        part = it.exit_latent(z.index_select(0, idx), d)
+        out = z.clone() if out is None else out
+        out.index_copy_(0, idx, part.to(out.dtype))
+    return z if out is None else out
 
 
 def run_dynamic(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | None) -> ReasoningResult:
@@ -124,6 +141,7 @@ def _dynamic(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | None) ->
         for i in gone:
             rec.steps[active[i]] = k + 1
         if len(gone) == n:  # every row left: nothing to select
+            z = it.exit_latent(z, k + 1)
             rec.exited.append((None if n == rec.B else active, z))
             if on_exit is not None:
                 on_exit(torch.tensor(active, device=device), z, it.act(z, c), [k + 1] * n)
@@ -140,6 +158,7 @@ def _dynamic(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | None) ->
         packed = torch.tensor(order + gone + rows, device=device)  # one host-to-device copy for all indices
         perm, rows_t = packed[:n], packed[n:]
         z, z_out, c_out, pending = it.split(c, z, perm, n_keep)
+        z_out = it.exit_latent(z_out, k + 1)
         rec.exited.append((rows, z_out))
         if on_exit is not None:  # the exited rows' actions go out before the rest is compacted
             on_exit(rows_t, z_out, it.act(z_out, c_out), [k + 1] * len(gone))
@@ -174,6 +193,14 @@ class ModuleIteration:
     def act(self, z: torch.Tensor, ctx) -> torch.Tensor:
         return self.model.act(z, ctx).mean
 
+    @property
+    def adapts(self) -> bool:
+        """Whether exits decode a per-depth corrected latent (an exit adapter)."""
+        return self.model.exit_adapter is not None
+
+    def exit_latent(self, z: torch.Tensor, depth: int) -> torch.Tensor:
+        return self.model.exit_latent(z, depth)
+
     def split(self, ctx, z: torch.Tensor, perm: torch.Tensor, n_keep: int) -> tuple:
         gone = perm[n_keep:]
         return z.index_select(0, perm[:n_keep]), z.index_select(0, gone), ctx.select(gone), None
@@ -199,7 +226,7 @@ class AgreementIteration:
         self.c, self.prev = None, None
 
     def context(self, ctx, donate: bool = False):
-        self.c, self.prev = self.it.context(ctx, donate), None
+        self.c, self.prev, self.depth = self.it.context(ctx, donate), None, 0
         return self.c
 
     def init_latent(self, ctx) -> torch.Tensor:
@@ -212,7 +239,8 @@ class AgreementIteration:
         return self.it.step(z, pre, c)
 
     def gate(self, z: torch.Tensor, pre) -> torch.Tensor:
-        a = self.it.act(z, self.c)[:, : self.n_exec]  # (B, n_exec, A)
+        self.depth += 1  # once per iteration: the synchronous loop scores every row each time
+        a = self.it.act(self.it.exit_latent(z, self.depth), self.c)[:, : self.n_exec]  # (B, n_exec, A) if it exits
         if self.prev is None:
             score = torch.zeros(z.shape[0], device=z.device)
         else:
@@ -222,6 +250,13 @@ class AgreementIteration:
 
     def act(self, z: torch.Tensor, c) -> torch.Tensor:
         return self.it.act(z, c)
+
+    @property
+    def adapts(self) -> bool:
+        return self.it.adapts
+
+    def exit_latent(self, z: torch.Tensor, depth: int) -> torch.Tensor:
+        return self.it.exit_latent(z, depth)
 
     def restore(self, c) -> None:
         self.it.restore(c)

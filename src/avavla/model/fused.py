@@ -319,6 +319,15 @@ class FusedReasoner:
         z = torch.lerp(z, h, alpha)  # z + (h - z) * alpha
         return z, self.pre(z)
 
+    @property
+    def adapts(self) -> bool:
+        """Whether exits decode a per-depth corrected latent (an exit adapter)."""
+        return self.model.exit_adapter is not None
+
+    def exit_latent(self, z: torch.Tensor, depth: int) -> torch.Tensor:
+        """AVAModel.exit_latent (an exit adapter is a few small matmuls at an exit: run as modules)."""
+        return self.model.exit_latent(z, depth)
+
     def act(self, z: torch.Tensor, fctx: FusedContext) -> torch.Tensor:
         """The action head's deterministic chunk (B, H, A), in normalised action space."""
         h = torch.addmm(fctx.head_pre, z, self.head_z)

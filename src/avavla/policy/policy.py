@@ -106,6 +106,12 @@ class AVAPolicy(nn.Module):
         if not 1 <= self.min_steps <= self.max_steps:
             raise ValueError(f"need 1 <= min_steps <= max_steps, got {self.min_steps}, {self.max_steps}")
 
+    def add_exit_adapter(self, hidden: int, seed: int = 0) -> None:
+        """Give the policy an identity-initialised per-depth exit adapter (model/exit_adapter.py) of this
+        hidden width, saved with it (config.json's exit_adapter_hidden); a no-op if it has one of that width."""
+        self.model.add_exit_adapter(hidden, torch.Generator().manual_seed(seed))
+        self.config = self.config.with_overrides({"exit_adapter_hidden": self.model.cfg.exit_adapter_hidden})
+
     def set_exit_rule(self, rule: str, agreement_eta: float | None = None) -> None:
         """Switch the exit rule at inference: "gate" (g_omega(z) > tau) or "agreement" (DeeR-VLA: exit once
         successive iterations' executed actions moved by at most agreement_eta, normalised units)."""
@@ -224,7 +230,8 @@ class AVAPolicy(nn.Module):
         with self._autocast():
             ctx = self.encode(obs, carried=False)
             z0, steps = self.model.unroll(ctx, n_steps or self.config.train_steps, u_mode)
-            latents = [s.z for s in steps] if self.config.deep_supervision else [steps[-1].z]
+            depths = range(1, len(steps) + 1) if self.config.deep_supervision else [len(steps)]
+            latents = [self.model.exit_latent(steps[d - 1].z, d) for d in depths]  # what an exit at d decodes
             per_depth = torch.stack(
                 [self.model.action_head.loss(self.model.act(z, ctx), target, is_pad) for z in latents]
             )  # (K, B)

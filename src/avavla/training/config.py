@@ -335,6 +335,9 @@ class CalibrateConfig:
     # bound); 1.0: never stop early (issue 9: 400 steps cost one RL policy 11 points at full depth, another 3)
     distill_max_drift: float = 0.05
     distill_check_every: int = 25  # steps between those checks
+    # > 0: distil into a per-depth exit adapter of this hidden width (model/exit_adapter.py) instead of the
+    # shared reasoning modules and action head, so the full depth cannot move (its drift is 0 by construction)
+    distill_adapter: int = 0
 
     def __post_init__(self):
         if self.label_rule not in ("deviation", "lookahead"):
@@ -359,6 +362,11 @@ class CalibrateConfig:
             raise ValueError(
                 f"need 0 <= distill_max_drift <= 1 (a share of frames) and distill_check_every >= 1, got "
                 f"{self.distill_max_drift}, {self.distill_check_every}"
+            )
+        if self.distill_adapter < 0 or (self.distill_adapter and not self.distill_steps):
+            raise ValueError(
+                f"calibrate.distill_adapter={self.distill_adapter}: need a hidden width >= 0, and > 0 only with "
+                f"calibrate.distill_steps > 0 (the adapter is what the distillation trains; got {self.distill_steps})"
             )
         if self.risk_stride < 1 or self.score_quantiles < 0:
             raise ValueError(

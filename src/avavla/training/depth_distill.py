@@ -16,6 +16,11 @@ the share of those frames whose full-depth executed actions moved by more than r
 starting policy's is measured; past `distill_max_drift` the distillation returns to its last check
 within budget and stops. The encoder stays frozen (its tokens are computed without grad); the
 reasoning modules and the action head are tuned; the exit gate and the critic are not touched.
+
+With `calibrate.distill_adapter` > 0 only a per-depth exit adapter (model/exit_adapter.py, added to the
+policy here, identity at first) is trained: the shared weights stay as Stage 3 left them, so the full
+depth's actions cannot move (the check then measures a drift of 0) and the held-out frames only report
+how far each depth still lags.
 """
 
 from __future__ import annotations
@@ -42,11 +47,20 @@ def depth_actions(policy: AVAPolicy, batch: dict, grad: bool) -> torch.Tensor:
         with torch.set_grad_enabled(grad):
             ctx = model.context(tokens)
             _, steps = model.unroll(ctx, policy.max_steps, u_mode="mean")
-            return torch.stack([model.act(s.z, ctx).mean[:, :n_exec] for s in steps], dim=1).float()
+            return torch.stack(
+                [model.act(model.exit_latent(s.z, k + 1), ctx).mean[:, :n_exec] for k, s in enumerate(steps)], dim=1
+            ).float()
 
 
-def trained_parameters(policy: AVAPolicy) -> list[torch.nn.Parameter]:
-    return [p for name, p in policy.model.named_parameters() if not name.startswith(FROZEN) and p.requires_grad]
+def trained_parameters(policy: AVAPolicy, adapter_only: bool = False) -> list[torch.nn.Parameter]:
+    """What the distillation tunes: the exit adapter alone, or every parameter outside FROZEN."""
+    if adapter_only:
+        return list(policy.model.exit_adapter.parameters())
+    return [
+        p
+        for name, p in policy.model.named_parameters()
+        if not name.startswith(FROZEN + ("exit_adapter.",)) and p.requires_grad
+    ]
 
 
 def split_check_frames(batches: list[dict], every: int = CHECK_EVERY) -> tuple[list[dict], list[dict]]:
@@ -150,7 +164,9 @@ def distill_depths(
     policy.eval()  # no dropout: the latents inference will see
     targets = [depth_actions(policy, b, grad=False)[:, -1] for b in batches]
     check_start = [depth_actions(policy, b, grad=False)[:, -1] for b in check]
-    params = trained_parameters(policy)
+    if cfg.distill_adapter:  # identity at first and at full depth: the targets above stay the model's
+        policy.add_exit_adapter(cfg.distill_adapter, seed)
+    params = trained_parameters(policy, adapter_only=bool(cfg.distill_adapter))
     optimizer = torch.optim.Adam(params, lr=cfg.distill_lr)
     generator = torch.Generator().manual_seed(seed)
     bar = run.progress(cfg.distill_steps) if run is not None else None
@@ -201,6 +217,7 @@ def distill_depths(
         "max_steps": cfg.distill_steps,
         "stopped": stop,
         "max_drift": cfg.distill_max_drift,
+        "adapter": cfg.distill_adapter,
         "n_frames": sum(len(t) for t in targets),
         "n_check_frames": sum(len(t) for t in check_start),
         "checks": checks,
