@@ -173,6 +173,12 @@ class AVAConfig:
                 f"exit_adapter_hidden={self.exit_adapter_hidden} must be >= 0 "
                 "(0: early exits decode their latent as is)"
             )
+        if self.exit_adapter_hidden and "latent" in self.history:
+            raise ValueError(
+                f"exit_adapter_hidden={self.exit_adapter_hidden} with history {list(self.history)}: an early exit "
+                "hands on its corrected latent, which training never carried; drop 'latent' from history or "
+                "set exit_adapter_hidden=0"
+            )
         if self.readout_token_dim < 0:
             raise ValueError(f"readout_token_dim={self.readout_token_dim} must be >= 0 (0: flatten the full width)")
         if self.readout_token_dim and self.readout != "flatten":

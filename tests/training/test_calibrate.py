@@ -520,3 +520,20 @@ def test_distilling_into_an_exit_adapter_leaves_the_full_depth_and_shared_weight
     assert torch.allclose(a, b, atol=1e-6)
     with pytest.raises(ValueError, match="distill_adapter=8"):
         CalibrateConfig(distill_adapter=8)  # without distillation steps there is nothing to train it
+
+
+def test_a_finished_stage_4_with_an_exit_adapter_loads_back_into_a_policy_without_one(dataset, tmp_path):
+    from avavla.training.depth_distill import depth_actions
+
+    root, train, val = dataset
+    cfg = CalibrateConfig(steps=5, batch_size=16, max_batches=2, distill_steps=4, distill_adapter=8)
+    policy = tiny_policy(root)
+    run_calibrate(policy, cfg, stage_run(tmp_path), loader(root, train), loader(root, val))
+    assert all(p.grad is None for p in policy.model.parameters())  # nothing left accumulated
+    again = tiny_policy(root)  # the Stage 3 policy a resumed run starts from: no adapter yet
+    run_calibrate(again, cfg, stage_run(tmp_path), loader(root, train), loader(root, val))
+    assert again.config.exit_adapter_hidden == 8 and again.model.cfg is again.config
+    batch = next(iter(loader(root, train, batch_size=4)))
+    assert torch.equal(depth_actions(again, batch, grad=False), depth_actions(policy, batch, grad=False))
+    with pytest.raises(ValueError, match="drop 'latent' from history"):
+        AVAConfig.preset("tiny", exit_adapter_hidden=8, history=("latent",))

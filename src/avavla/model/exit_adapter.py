@@ -12,7 +12,9 @@ max_steps the action head reads
 instead of z_d, one small MLP per depth; at max_steps and past it z'_d = z_d. W2 and b2 start at zero
 (the identity), the gate still reads z_d, and the reasoning carries on from z_d, so the full depth's
 actions, the exit decisions and every later iteration are exactly the model's without it; only the
-action an early exit executes changes.
+action an early exit executes changes. The early-exit loops return the corrected latent (what the head
+decodes) as ReasoningResult.z, so a config that carries its latent to the next control step
+(history "latent") refuses an adapter.
 """
 
 from __future__ import annotations

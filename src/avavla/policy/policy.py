@@ -111,6 +111,7 @@ class AVAPolicy(nn.Module):
         hidden width, saved with it (config.json's exit_adapter_hidden); a no-op if it has one of that width."""
         self.model.add_exit_adapter(hidden, torch.Generator().manual_seed(seed))
         self.config = self.config.with_overrides({"exit_adapter_hidden": self.model.cfg.exit_adapter_hidden})
+        self.model.cfg = self.config  # one config object, as set_exit_rule keeps it
 
     def set_exit_rule(self, rule: str, agreement_eta: float | None = None) -> None:
         """Switch the exit rule at inference: "gate" (g_omega(z) > tau) or "agreement" (DeeR-VLA: exit once

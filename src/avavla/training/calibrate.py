@@ -373,6 +373,7 @@ def choose_tau(errors: dict[float, np.ndarray], cfg: CalibrateConfig) -> dict:
 def apply_tau(policy: AVAPolicy, tau: float) -> None:
     """Into the config (saved in config.json, used by from_pretrained) and the live exit rule."""
     policy.config = policy.config.with_overrides({"tau": float(tau)})
+    policy.model.cfg = policy.config  # one config object (bench edits policy.config.fused_inference in place)
     policy.set_exit(tau=float(tau))
 
 
@@ -500,6 +501,8 @@ def _write_calibration(run: StageRun, result: dict) -> None:
 def _load_finished(policy: AVAPolicy, run: StageRun, status: dict) -> dict:
     """A finished stage: load its gate and tau into `policy`; rewrite calibration.json if a kill lost it."""
     saved = run.load_policy()
+    if saved.config.exit_adapter_hidden:  # Stage 4 distilled into an exit adapter (calibrate.distill_adapter)
+        policy.add_exit_adapter(saved.config.exit_adapter_hidden)
     policy.load_state_dict(saved.state_dict())
     apply_tau(policy, saved.config.tau)
     result = status["metrics"]

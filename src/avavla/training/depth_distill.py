@@ -37,16 +37,18 @@ FROZEN = ("encoder.", "exit_gate.", "critic.")  # parameter prefixes the distill
 CHECK_EVERY = 3  # one in CHECK_EVERY episodes of the gate's frames is held out of the distillation
 
 
-def depth_actions(policy: AVAPolicy, batch: dict, grad: bool) -> torch.Tensor:
-    """(B, K, n_action_steps, A): the executed actions each depth's latent decodes to (mean u)."""
+def depth_actions(policy: AVAPolicy, batch: dict, grad: bool, adapter_only: bool = False) -> torch.Tensor:
+    """(B, K, n_action_steps, A): the executed actions each depth's latent decodes to (mean u). With
+    adapter_only, grad reaches the exit adapter alone (the unroll runs without it)."""
     obs = check_observation(batch, policy.config, batched=True)
     model, n_exec = policy.model, policy.config.n_action_steps
     with policy._autocast():
         with torch.no_grad():
             tokens = policy.encode_obs(obs, carried=False)
-        with torch.set_grad_enabled(grad):
+        with torch.set_grad_enabled(grad and not adapter_only):
             ctx = model.context(tokens)
             _, steps = model.unroll(ctx, policy.max_steps, u_mode="mean")
+        with torch.set_grad_enabled(grad):
             return torch.stack(
                 [model.act(model.exit_latent(s.z, k + 1), ctx).mean[:, :n_exec] for k, s in enumerate(steps)], dim=1
             ).float()
@@ -177,7 +179,8 @@ def distill_depths(
     try:
         for step in range(1, cfg.distill_steps + 1):
             i = int(torch.randint(len(batches), (1,), generator=generator))
-            loss = (depth_actions(policy, batches[i], grad=True) - targets[i][:, None]).pow(2).mean()
+            actions = depth_actions(policy, batches[i], grad=True, adapter_only=bool(cfg.distill_adapter))
+            loss = (actions - targets[i][:, None]).pow(2).mean()
             loss.backward()
             grad_norm = clip_and_step(optimizer, params, max_norm=1.0)
             first = loss.item() if step == 1 else first
@@ -207,6 +210,7 @@ def distill_depths(
     finally:
         if bar is not None:
             bar.close()
+        policy.model.zero_grad(set_to_none=True)  # no gradient outlives the distillation (the head's included)
         policy.model.invalidate_inference_cache()
         policy.train(was_training)
     after = torch.cat(
