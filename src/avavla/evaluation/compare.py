@@ -109,12 +109,17 @@ def length_cells(base: list[Run], runs: list[Run], first: bool) -> list[str]:
     return [median, f"{mean:+.1f} ({lo:+.1f} to {hi:+.1f}), {len(both)} ep."]
 
 
+def control_steps(reasoning: dict) -> int:
+    """An evaluation's control steps, its weight when reasoning is pooled (at least 1: older files lack the count)."""
+    return max(int(reasoning.get("control_steps") or 0), 1)
+
+
 def mean_reasoning(runs: list[Run]) -> float | None:
     """Reasoning per control step over the runs, weighted by their control steps; None if any reports none."""
     told = [r.reasoning for r in runs if r.reasoning]
     if not told or len(told) < len(runs):
         return None
-    weights = [max(int(a.get("control_steps") or 0), 1) for a in told]
+    weights = [control_steps(a) for a in told]
     return sum(w * float(a["mean_reasoning_steps"]) for w, a in zip(weights, told)) / sum(weights)
 
 

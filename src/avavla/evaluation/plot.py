@@ -23,7 +23,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from avavla.evaluation.compare import Run, load_run, mean_reasoning
+from avavla.evaluation.compare import Run, control_steps, load_run, mean_reasoning
 from avavla.evaluation.schema import reasoning_report, success_summary, task_metrics
 
 # metrics whose panels come first when a stage logs them (the rest follow in log order)
@@ -259,7 +259,7 @@ def join_evals(label: str, runs: list[Run]) -> dict:
         told = [r.reasoning or {} for r in runs]
         joined["ava"] = {
             "mean_reasoning_steps": steps,
-            "control_steps": sum(max(int(a.get("control_steps") or 0), 1) for a in told),
+            "control_steps": sum(control_steps(a) for a in told),
             "reasoning_unit": told[0].get("reasoning_unit", "iterations"),
         }
     return joined

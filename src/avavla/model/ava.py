@@ -166,8 +166,10 @@ class AVAModel(nn.Module):
             z = steps[-1].z
         return z0, steps
 
-    def act(self, z: torch.Tensor, ctx: ReasoningContext) -> ActionOutput:
-        return self.action_head(z, ctx.obs.pooled)
+    def act(self, z: torch.Tensor, ctx: ReasoningContext, depth: int | None = None) -> ActionOutput:
+        """The action head on z; with `depth` (the iterations z ran), what an exit there executes: through
+        the exit adapter where the model has one (exit_latent). The loops pass latents already corrected."""
+        return self.action_head(z if depth is None else self.exit_latent(z, depth), ctx.obs.pooled)
 
     def exit_latent(self, z: torch.Tensor, depth: int) -> torch.Tensor:
         """The latent the action head decodes for samples exiting after `depth` iterations: z itself, or

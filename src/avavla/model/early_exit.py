@@ -105,16 +105,11 @@ def exit_rows(it, z: torch.Tensor, depths: list[int]) -> torch.Tensor:
     without an exit adapter)."""
     if not it.adapts:
         return z
-    out = None
-    for d in sorted(set(depths)):
-        rows = [i for i, s in enumerate(depths) if s == d]
-        if len(rows) == len(depths):
-            return it.exit_latent(z, d)
-        idx = torch.tensor(rows, device=z.device)
-        part = it.exit_latent(z.index_select(0, idx), d)
-        out = z.clone() if out is None else out
-        out.index_copy_(0, idx, part.to(out.dtype))
-    return z if out is None else out
+    out = z.clone()
+    for d in set(depths):
+        idx = torch.tensor([i for i, s in enumerate(depths) if s == d], device=z.device)
+        out.index_copy_(0, idx, it.exit_latent(z.index_select(0, idx), d).to(out.dtype))
+    return out
 
 
 def run_dynamic(it, c, z: torch.Tensor, rec: ExitRecord, on_exit: OnExit | None) -> ReasoningResult:

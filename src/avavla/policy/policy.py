@@ -232,10 +232,9 @@ class AVAPolicy(nn.Module):
             ctx = self.encode(obs, carried=False)
             z0, steps = self.model.unroll(ctx, n_steps or self.config.train_steps, u_mode)
             depths = range(1, len(steps) + 1) if self.config.deep_supervision else [len(steps)]
-            latents = [self.model.exit_latent(steps[d - 1].z, d) for d in depths]  # what an exit at d decodes
             per_depth = torch.stack(
-                [self.model.action_head.loss(self.model.act(z, ctx), target, is_pad) for z in latents]
-            )  # (K, B)
+                [self.model.action_head.loss(self.model.act(steps[d - 1].z, ctx, d), target, is_pad) for d in depths]
+            )  # (K, B): what an exit at each depth executes
             action_loss = per_depth.mean()
             # mean over latent units, not the sum: summed over 128 dims with lambda2 = 0.1 it started at
             # 35x the action loss and raised held-out action error by 53% (issue 9)

@@ -118,10 +118,8 @@ def trace_batch(policy: AVAPolicy, batch: dict, cfg: CalibrateConfig) -> DepthTr
         ctx = policy.encode(obs, carried=False)
         _, steps = model.unroll(ctx, policy.max_steps, u_mode="mean")
         z = torch.stack([s.z for s in steps], dim=1)  # (B, K, Dz)
-        # what an exit after k + 1 iterations executes (through the exit adapter, where the model has one)
-        actions = torch.stack(
-            [model.act(model.exit_latent(s.z, k + 1), ctx).mean for k, s in enumerate(steps)], dim=1
-        ).float()  # (B, K, H, A)
+        # (B, K, H, A): what an exit after k + 1 iterations executes (through the exit adapter, if any)
+        actions = torch.stack([model.act(s.z, ctx, k + 1).mean for k, s in enumerate(steps)], dim=1).float()
         values = torch.stack([model.critic(s.z, ctx.obs.pooled) for s in steps], dim=1).float()  # (B, K)
     # a rollout frame (training/calibration_frames.py) has no demonstration: its target is full depth's chunk
     target = policy._action_target(batch) if "action" in batch else actions[:, -1]  # (B, H, A)

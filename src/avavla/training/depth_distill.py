@@ -49,9 +49,8 @@ def depth_actions(policy: AVAPolicy, batch: dict, grad: bool, adapter_only: bool
             ctx = model.context(tokens)
             _, steps = model.unroll(ctx, policy.max_steps, u_mode="mean")
         with torch.set_grad_enabled(grad):
-            return torch.stack(
-                [model.act(model.exit_latent(s.z, k + 1), ctx).mean[:, :n_exec] for k, s in enumerate(steps)], dim=1
-            ).float()
+            actions = [model.act(s.z, ctx, k + 1).mean[:, :n_exec] for k, s in enumerate(steps)]
+            return torch.stack(actions, dim=1).float()
 
 
 def trained_parameters(policy: AVAPolicy, adapter_only: bool = False) -> list[torch.nn.Parameter]:
@@ -166,9 +165,10 @@ def distill_depths(
     policy.eval()  # no dropout: the latents inference will see
     targets = [depth_actions(policy, b, grad=False)[:, -1] for b in batches]
     check_start = [depth_actions(policy, b, grad=False)[:, -1] for b in check]
-    if cfg.distill_adapter:  # identity at first and at full depth: the targets above stay the model's
+    adapter_only = bool(cfg.distill_adapter)
+    if adapter_only:  # identity at first and at full depth: the targets above stay the model's
         policy.add_exit_adapter(cfg.distill_adapter, seed)
-    params = trained_parameters(policy, adapter_only=bool(cfg.distill_adapter))
+    params = trained_parameters(policy, adapter_only)
     optimizer = torch.optim.Adam(params, lr=cfg.distill_lr)
     generator = torch.Generator().manual_seed(seed)
     bar = run.progress(cfg.distill_steps) if run is not None else None
@@ -179,7 +179,7 @@ def distill_depths(
     try:
         for step in range(1, cfg.distill_steps + 1):
             i = int(torch.randint(len(batches), (1,), generator=generator))
-            actions = depth_actions(policy, batches[i], grad=True, adapter_only=bool(cfg.distill_adapter))
+            actions = depth_actions(policy, batches[i], grad=True, adapter_only=adapter_only)
             loss = (actions - targets[i][:, None]).pow(2).mean()
             loss.backward()
             grad_norm = clip_and_step(optimizer, params, max_norm=1.0)

@@ -82,7 +82,7 @@ def unroll_decisions(
         z = steps[-1].z
         latents.append(z)
     head = model.action_head
-    out = model.act(model.exit_latent(z, n_steps), ctx)  # the full depth: z itself unless n_steps < max_steps
+    out = model.act(z, ctx, n_steps)  # at full depth z itself; through the exit adapter if n_steps < max_steps
     if action is None:
         action = out.mean if action_mode == "mean" else head.sample(out)
     pooled = ctx.obs.pooled.detach()
