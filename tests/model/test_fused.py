@@ -157,3 +157,20 @@ def test_reason_refuses_bad_depth_bounds():
         ctx = policy.encode(obs, carried=True)
         with pytest.raises(ValueError, match="min_steps=1, max_steps=0"):
             policy.model.reason(ctx, 0.5, 1, 0)
+
+
+def test_weights_prepared_under_autocast_serve_calls_without_it():
+    """The first call under a bf16 autocast builds the fused weights; a later float call must still work and
+    match the module path (weights multiplied out under autocast used to be bf16: Float and BFloat16 error)."""
+    policy = _policy()
+    obs = check_observation(fake_obs(policy.config, B, seed=7), policy.config)
+    exit_at = torch.tensor([1, 8, 3, 2, 5])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        _, a_bf16 = _reason(policy, obs, True, exit_at=exit_at)
+    fus, a_fus = _reason(policy, obs, True, exit_at=exit_at)
+    ref, a_ref = _reason(policy, obs, False, exit_at=exit_at)
+    assert a_fus.dtype == torch.float32
+    assert torch.allclose(a_fus, a_ref, atol=1e-5, rtol=0)
+    assert torch.allclose(fus.z, ref.z, atol=1e-5, rtol=0)
+    assert not torch.equal(a_bf16.float(), a_ref)  # the autocast call did run in bf16
+    assert torch.allclose(a_bf16.float(), a_ref, atol=0.05, rtol=0)

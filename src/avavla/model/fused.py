@@ -160,7 +160,9 @@ class FusedReasoner:
         except RuntimeError:  # parameters created under inference_mode have no version counter
             key = tuple(p.data_ptr() for p in self._params)
         if key != self._key:
-            with torch.no_grad():
+            # in the parameters' dtype whatever autocast is active: weights multiplied out under a bf16 autocast
+            # would be bf16, and a later call outside it would mix Float and BFloat16 (autocast casts per call)
+            with torch.no_grad(), torch.autocast(self._params[0].device.type, enabled=False):
                 self._build()
             self._key = key
         return self
