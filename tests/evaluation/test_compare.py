@@ -22,6 +22,15 @@ def test_wilson_matches_known_values():
     assert lo == pytest.approx(0.0, abs=1e-9) and 25 < hi < 35
 
 
+def test_wilson_holds_the_rate_and_stays_in_0_100():
+    # rounding used to put the upper end of 10/10 (and 27 other all-success counts up to 100) under 100
+    for n in range(1, 201):
+        for k in range(n + 1):
+            lo, hi = wilson(k, n)
+            assert 0.0 <= lo <= 100.0 * k / n <= hi <= 100.0, (k, n, lo, hi)
+    assert wilson(10, 10)[1] == 100.0 and wilson(0, 10)[0] == 0.0
+
+
 def test_t_interval_needs_two_seeds_and_widens_with_spread():
     assert t_interval([80.0]) is None
     narrow, wide = t_interval([80.0, 82.0, 81.0]), t_interval([60.0, 100.0, 80.0])

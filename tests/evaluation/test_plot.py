@@ -128,3 +128,20 @@ def test_per_task_success_rates_share_one_panel_as_rolling_means(tmp_path):
     per_task = figure[1][1]
     assert per_task["reach-v3"] == ([1000, 2000, 3000], [0.25, 0.375, 0.625])
     assert per_task["push-v3"][1] == [1.0, 1.0, 1.0]
+
+
+def test_frontier_draws_points_that_succeed_every_episode(tmp_path):
+    """10 of 10 successes (the demo's AVA-VLA row) used to give a negative error bar and crash the demo's report."""
+    write_run(tmp_path)
+    folders = []
+    for steps in (1.0, 6.0):
+        folder = tmp_path / f"ev{steps}"
+        folder.mkdir()
+        info = {
+            "per_task": {"reach-v3": {"successes": [True] * 10, "seeds": list(range(10_000, 10_010))}},
+            "ava": {"mean_reasoning_steps": steps, "reasoning_unit": "iterations", "control_steps": 10},
+        }
+        (folder / "eval_info.json").write_text(json.dumps(info))
+        folders.append(f"d{steps:g}={folder}")
+    assert cli_main([str(tmp_path), "--evals", *folders]) == 0
+    assert (tmp_path / "plots" / "frontier.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -34,7 +34,8 @@ def wilson(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return 100 * (centre - half), 100 * (centre + half)
+    # exactly, the interval holds p and lies in [0, 1]; rounding can put the upper end of 10/10 under 1
+    return 100 * max(0.0, min(centre - half, p)), 100 * min(1.0, max(centre + half, p))
 
 
 def success_summary(successes: list[bool]) -> dict:
