@@ -33,9 +33,8 @@ def success_figures(node):
 def check_written(res, out):
     folder = out / res["experiment"]
     saved = json.loads((folder / "results.json").read_text())
-    assert {"command", "git_commit", "machine", "seeds", "rows", "claims", "notes", "plots", "paper_table"} <= set(
-        saved
-    )
+    keys = {"command", "git_commit", "machine", "seeds", "suites", "rows", "claims", "notes", "plots", "paper_table"}
+    assert keys <= set(saved) and saved["suites"][0] == saved["suite"]
     assert saved["command"].startswith(f"avavla experiment {res['experiment']} ")
     table = (folder / "table.md").read_text()
     assert table.startswith("| ") and "Paper column" in table

@@ -5,6 +5,7 @@
     avavla experiment ablation --scale full --seeds 0,1,2      # the real run (MT10)
     avavla experiment all --scale demo                         # every experiment, in the paper's order
     avavla experiment probes --scale full --data data/mt10     # train on demonstrations collected before
+    avavla experiment main --scale full --suites mt10          # main on MT10 only (MT50 trains for hours)
 
 Writes OUT/NAME/results.json, table.md and plots/*.png; datasets, checkpoints and finished cells go
 to the cache (OUT/cache, shared by every experiment), so a killed run continues where it stopped and
@@ -33,6 +34,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--data",
         help="an existing dataset of the scale's first suite (e.g. from `avavla collect`) instead of collecting "
         "one; checkpoints are keyed by its metadata, so they are not shared with runs on collected data",
+    )
+    p.add_argument(
+        "--suites",
+        help="comma-separated suites of the scale to run, the first one the benchmark (default: all of the "
+        "scale's; full: mt10,mt50). Only `main` reads more than the first: `main --suites mt10` skips MT50",
     )
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -69,6 +75,8 @@ def cli_main(argv: list[str]) -> int:
         scale = get_scale(args.scale)
         names = list(EXPERIMENTS) if args.name == "all" else [lookup("experiment", args.name, EXPERIMENTS).name]
         given = parse_seeds(args.seeds) if args.seeds else None
+        if args.suites:
+            scale = scale.only_suites([n.strip() for n in args.suites.split(",") if n.strip()])
         if args.data:
             try:
                 Cache.given(args.data)  # a clear error now, not after the first experiment's other cells
@@ -85,6 +93,7 @@ def cli_main(argv: list[str]) -> int:
             f"avavla experiment {name} --scale {scale.name} --seeds {','.join(map(str, seeds))} --out {out}"
             + (f" --cache {args.cache}" if args.cache else "")
             + (f" --data {args.data}" if args.data else "")
+            + (f" --suites {args.suites}" if args.suites else "")
         )
         try:
             results = run_experiment(EXPERIMENTS[name], scale, seeds, out, cache, not args.no_progress, command)

@@ -194,6 +194,7 @@ def run_experiment(
         "scale": scale.name,
         "seeds": list(seeds),
         "suite": scale.suite.suite,
+        "suites": [s.suite for s in scale.suites],  # `main` reports each
         "data_root": scale.data_root,  # None: collected into the cache by the scale's settings
         "eval_episodes_per_task": scale.eval_episodes,
         "eval_max_steps": scale.eval_max_steps,

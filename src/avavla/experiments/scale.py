@@ -114,6 +114,17 @@ class Scale:
     def suite(self) -> Suite:
         return self.suites[0]
 
+    def only_suites(self, names: list[str]) -> Scale:
+        """The same scale on some of its suites, in the order given (the first is every experiment's benchmark)."""
+        known = {s.suite: s for s in self.suites}
+        unknown = [n for n in names if n not in known]
+        if not names or unknown or len(set(names)) != len(names):
+            raise ValueError(
+                f"suites {names!r}: give distinct suites of the {self.name!r} scale, some of {list(known)}"
+                + (f" ({unknown} are not among them)" if unknown else "")
+            )
+        return dataclasses.replace(self, suites=tuple(known[n] for n in names))
+
     def with_sets(self, **sets) -> Scale:
         """The same scale with extra training overrides on every suite."""
         return dataclasses.replace(
