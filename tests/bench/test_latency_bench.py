@@ -85,3 +85,25 @@ def test_unknown_command_suggests_the_nearest(capsys):
 
     with pytest.raises(SystemExit, match="did you mean 'bench latency'"):
         main(["bench", "latncy"])
+
+
+def test_matched_cot_row_runs_at_a_given_budget():
+    import pytest
+
+    from avavla.bench.latency import bench_batch1, fresh_cot
+    from avavla.config import AVAConfig
+    from avavla.policy import AVAPolicy
+
+    policy = AVAPolicy(AVAConfig.preset("tiny")).eval()
+    cot, tokens = fresh_cot(policy, 3)
+
+    def matched(budget_ms):
+        res = bench_batch1(policy, 3, 1, 2, False, cot.eval(), tokens, depths=(3,), cot_budget_ms=budget_ms)
+        return res["cot"], res["rows"]["cot_matched"]["mean_steps"]
+
+    info, written = matched(1e-6)  # spent before the first token
+    assert info["matched_budget_ms"] == 1e-6 and info["budget_source"] == "given" and written == 0
+    info, written = matched(1e6)  # room for every scheduled token
+    assert info["matched_budget_ms"] == 1e6 and written == info["tokens_full"] == 3
+    with pytest.raises(ValueError, match="cot_budget_ms=0.0: give a positive budget"):
+        matched(0.0)

@@ -87,9 +87,14 @@ def bench_batch1(
     cot: CoTPolicy,
     cot_tokens: int | None = None,
     depths: tuple[int, ...] = (3, 5, 10),
+    cot_budget_ms: float | None = None,
 ) -> dict:
-    """cot_tokens: the token count scheduled on an untrained decoder (None: `cot` runs to its own <eos>);
-    depths: the fixed-depth rows beside direct (depth 1), fixed_<d> (the experiments add K_max)."""
+    """cot_tokens: the token count scheduled (an untrained decoder, or a trained one whose evaluation wrote
+    that many: on the fake observation it may never write <eos>); None: `cot` runs to its own <eos>.
+    depths: the fixed-depth rows beside direct (depth 1), fixed_<d> (the experiments add K_max).
+    cot_budget_ms: cot_matched's time budget per call; None: the median adaptive call so far in this run."""
+    if cot_budget_ms is not None and not cot_budget_ms > 0:
+        raise ValueError(f"cot_budget_ms={cot_budget_ms!r}: give a positive budget in ms, or None")
     cfg = policy.config
     obs = fake_obs(cfg, None)
     policy.reset()
@@ -119,13 +124,16 @@ def bench_batch1(
     cot_obs, tokens_used = fake_obs(cot.config, None), {k: [] for k in COT_ROWS}
     cot.reset()
 
+    def matched_budget() -> float:
+        return cot_budget_ms if cot_budget_ms is not None else float(np.median(adaptive_ms[-n:]))
+
     def run_cot(row: str):
         def fn():
             scheduled = cot_tokens or 0  # an untrained decoder's <eos> is suppressed until the schedule's count
             budget = {
                 "cot_full": dict(tokens=cot_tokens),
                 "cot_0": dict(tokens=0),
-                "cot_matched": dict(tokens=cot_tokens, ms=float(np.median(adaptive_ms[-n:]))),
+                "cot_matched": dict(tokens=cot_tokens, ms=matched_budget()),
             }[row]
             cot.set_truncate(**budget, min_tokens=scheduled if row != "cot_0" else 0)
             tokens_used[row].append(int(cot.infer(cot_obs)["reasoning_tokens"]))
@@ -164,7 +172,8 @@ def bench_batch1(
         "ms_per_token": (rows["cot_full"]["p50_ms"] - rows["cot_0"]["p50_ms"]) / max(written, 1.0),
         "tokens_full": written,
         "tokens_matched": rows["cot_matched"]["mean_steps"],
-        "matched_budget_ms": float(np.median(adaptive_ms[-n:])),
+        "matched_budget_ms": matched_budget(),
+        "budget_source": "median adaptive call of this run" if cot_budget_ms is None else "given",
         "token_source": "decoder (<eos>)" if cot_tokens is None else f"schedule ({cot_tokens} tokens)",
     }
     return {

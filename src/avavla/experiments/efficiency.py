@@ -39,13 +39,26 @@ FRAMES_NOTE = (
 )
 
 
+def _tokens_written(cell: dict) -> int:
+    """Tokens per control step the CoT wrote in an evaluation cell (at least 1)."""
+    steps = cell.get("mean_reasoning_steps")
+    if steps is None:
+        raise ValueError("the CoT evaluation cell has no mean_reasoning_steps; rerun it with today's evaluator")
+    return max(1, round(steps))
+
+
 def _mean_over_seeds(cells: list[dict], key: str) -> float:
     return float(np.mean([c[key] for c in cells]))
 
 
 def latency(ctx) -> Result:
     """The latency table (direct, no exit, adaptive, explicit CoT full and matched) with each row's success."""
-    benches = {s: bench_cell(ctx, s) for s in ctx.seeds}
+    cot_evals = evaluate_rows(ctx, [ROWS["cot_full"]], n_envs=1)
+    # the bench times the CoT writing what it wrote in closed loop, and the matched row at the budget
+    # matched-latency-cot uses (AVA-VLA's mean batch-1 call on held-out frames), so both tables share its cell
+    tokens = {s: _tokens_written(c) for s, c in zip(ctx.seeds, cot_evals["cot_full"]["cells"])}
+    budget = {s: frame_latency_cell(ctx, ROWS["full"], s)["mean_ms"] for s in ctx.seeds}
+    benches = {s: bench_cell(ctx, s, tokens[s], budget[s]) for s in ctx.seeds}
     bench_key = {
         "direct": "direct",
         "no_exit": "no_exit",
@@ -54,14 +67,10 @@ def latency(ctx) -> Result:
         "cot_matched": "cot_matched",
     }
     rows = [ROWS["direct"], ROWS["no_exit"], ROWS["full"]]
-    evals = evaluate_rows(ctx, rows) | evaluate_rows(ctx, [ROWS["cot_full"]], n_envs=1)
+    evals = evaluate_rows(ctx, rows) | cot_evals
     matched = [
         ctx.evaluate(
-            ROWS["cot_full"].but(
-                key="cot_matched",
-                label="explicit CoT (matched to adaptive)",
-                truncate_ms=benches[s]["cot"]["matched_budget_ms"],
-            ),
+            ROWS["cot_full"].but(key="cot_matched", label="explicit CoT (matched to adaptive)", truncate_ms=budget[s]),
             s,
             n_envs=1,
         )
@@ -126,9 +135,11 @@ def latency(ctx) -> Result:
     head = ["row", "steps (iterations or tokens)", "mean ms", "P90 ms", "Hz", "success % (95% CI), episodes", "paper"]
     notes = [
         "timing: `avavla bench latency`'s batch-1 rows (bench_batch1) on the trained full model and the "
-        "trained CoT baseline, one intra-op thread, on one fake observation; mean over seeds",
-        "the matched CoT row's budget is the median adaptive call of the same bench run; it is evaluated "
-        "with one env so that the budget is a batch-1 budget",
+        "trained CoT baseline, one intra-op thread, on one fake observation; mean over seeds. The CoT rows "
+        "write the tokens per step its closed-loop evaluation wrote (rounded; on the fake observation the decoder "
+        "would not stop at <eos>)",
+        "the matched CoT row's budget is AVA-VLA adaptive's mean batch-1 call on held-out frames (the budget of "
+        "matched-latency-cot); it is evaluated with one env so that the budget is a batch-1 budget",
         "CoT steps are tokens written per control step; AVA-VLA steps are latent iterations",
     ]
     plots = [

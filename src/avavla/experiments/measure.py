@@ -82,10 +82,19 @@ def eval_summary(info: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------- latency
-def bench_cell(ctx, seed: int) -> dict:
-    """bench_batch1 on the full model (trained gate) and the trained CoT baseline, with a K_max row."""
+def bench_cell(ctx, seed: int, cot_tokens: int, cot_budget_ms: float) -> dict:
+    """bench_batch1 on the full model (trained gate) and the trained CoT baseline, with a K_max row. The CoT
+    rows write `cot_tokens` (what its evaluation wrote per step: on the bench's fake observation the decoder
+    may never write <eos> and would run to its token limit); cot_matched gets `cot_budget_ms` per call."""
     full, cot = ctx.checkpoint("full", seed), ctx.checkpoint("cot", seed)
-    key = {"checkpoint": full.key, "cot": cot.key, "n": ctx.scale.latency_calls, "warmup": ctx.scale.latency_warmup}
+    key = {
+        "checkpoint": full.key,
+        "cot": cot.key,
+        "n": ctx.scale.latency_calls,
+        "warmup": ctx.scale.latency_warmup,
+        "cot_tokens": int(cot_tokens),
+        "cot_budget_ms": float(cot_budget_ms),
+    }
 
     def compute(folder: Path) -> dict:
         import torch
@@ -105,7 +114,9 @@ def bench_cell(ctx, seed: int) -> dict:
                 adaptive_depth=2,
                 trained_gate=True,
                 cot=CoTPolicy.from_pretrained(cot.policy).eval(),
+                cot_tokens=int(cot_tokens),
                 depths=depths,
+                cot_budget_ms=float(cot_budget_ms),
             )
         rows = res["rows"]
         rows["no_exit"] = rows[f"fixed_{policy.config.max_steps}"]
