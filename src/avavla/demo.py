@@ -19,13 +19,14 @@ from pathlib import Path
 from avavla.training.config import TrainConfig
 from avavla.utils.io import atomic_write_text
 
-# Stage budgets sized for ~10 minutes on 2 quiet CPU cores (docs/results.md has the measured times).
+# Stage budgets of ~15 minutes on 2 quiet CPU cores: 14 min 43 s measured with two cameras, every task 100% for
+# BC and AVA-VLA (2,000 BC steps and 10 PPO iterations took 18 min 19 s; docs/results.md has the stage times).
 DEMO_SETS = {
-    "bc.steps": 2000,
+    "bc.steps": 1500,
     "bc.ckpt_every": 250,
     "warmup.steps": 300,
     "warmup.ckpt_every": 150,
-    "ppo.iterations": 10,
+    "ppo.iterations": 8,
     "ppo.n_envs": 4,
     "ppo.rollout_steps": 64,
     "ppo.minibatch_size": 64,
