@@ -112,7 +112,9 @@ def _per_task_plot(ctx, suite: str, cells: dict[str, list[dict]]) -> str | None:
             ha="right",
             fontsize=7,
         )
-        ax.set_ylabel(f"success (%), {ctx.scale.eval_episodes} episodes x {len(ctx.seeds)} seeds per bar")
+        ax.set_ylabel("success (%)")  # the count goes in the title: a long axis label is cut off at this height
+        seeds = "seed" if len(ctx.seeds) == 1 else "seeds"
+        ax.set_title(f"{suite}: {ctx.scale.eval_episodes} episodes x {len(ctx.seeds)} {seeds} per bar", fontsize=9)
         ax.set_ylim(0, 105)
         ax.legend(fontsize=7)
         return fig
