@@ -47,6 +47,12 @@ def _tokens_written(cell: dict) -> int:
     return max(1, round(steps))
 
 
+def _matched_budget_ms(ctx, seed: int) -> float:
+    """The explicit CoT's per-call budget at matched latency: AVA-VLA adaptive's mean batch-1 call on held-out
+    frames. `latency` and `matched-latency-cot` both use it, so they share the truncated CoT's evaluation."""
+    return frame_latency_cell(ctx, ROWS["full"], seed)["mean_ms"]
+
+
 def _mean_over_seeds(cells: list[dict], key: str) -> float:
     return float(np.mean([c[key] for c in cells]))
 
@@ -54,10 +60,9 @@ def _mean_over_seeds(cells: list[dict], key: str) -> float:
 def latency(ctx) -> Result:
     """The latency table (direct, no exit, adaptive, explicit CoT full and matched) with each row's success."""
     cot_evals = evaluate_rows(ctx, [ROWS["cot_full"]], n_envs=1)
-    # the bench times the CoT writing what it wrote in closed loop, and the matched row at the budget
-    # matched-latency-cot uses (AVA-VLA's mean batch-1 call on held-out frames), so both tables share its cell
+    # the bench times the CoT writing what it wrote in closed loop, and the matched row at _matched_budget_ms
     tokens = {s: _tokens_written(c) for s, c in zip(ctx.seeds, cot_evals["cot_full"]["cells"])}
-    budget = {s: frame_latency_cell(ctx, ROWS["full"], s)["mean_ms"] for s in ctx.seeds}
+    budget = {s: _matched_budget_ms(ctx, s) for s in ctx.seeds}
     benches = {s: bench_cell(ctx, s, tokens[s], budget[s]) for s in ctx.seeds}
     bench_key = {
         "direct": "direct",
@@ -374,7 +379,7 @@ def _phase_depths(ctx) -> dict:
 def matched_latency_cot(ctx) -> Result:
     """BC, explicit CoT truncated to AVA-VLA's latency, and AVA-VLA: latency and success."""
     full, bc, cot = ROWS["full"], ROWS["bc"], ROWS["cot_full"]
-    budget = {s: frame_latency_cell(ctx, full, s)["mean_ms"] for s in ctx.seeds}
+    budget = {s: _matched_budget_ms(ctx, s) for s in ctx.seeds}
     matched = {
         s: cot.but(key="cot_matched", label="explicit CoT, truncated to AVA-VLA's latency", truncate_ms=budget[s])
         for s in ctx.seeds
