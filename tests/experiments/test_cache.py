@@ -107,6 +107,20 @@ def test_cell_is_computed_once_and_a_failed_one_again(tmp_path):
     assert cache.cell("demo", {"a": 3}, compute)["value"] == 3
 
 
+def test_cell_logs_what_it_computes_before_it_starts_and_nothing_once_done(tmp_path):
+    lines = []
+    cache = Cache(tmp_path, progress=False, log=lines.append)
+    key = {"checkpoint": "ab12", "row": {"recipe": "full", "depth": None}, "seed": 0}
+    key["perturbations"] = [["lighting", 3.0]]
+    started = []
+    cache.cell("eval", key, lambda folder: started.append(list(lines)) or {"value": 1})
+    folder = tmp_path / "cells" / "eval" / digest(key)
+    assert started == [[f"cell eval (recipe=full seed=0 perturbations=lighting:3.0) -> {folder}"]]
+    assert len(lines) == 2 and lines[1].startswith("cell eval done in ")
+    cache.cell("eval", key, lambda folder: {"value": 2})
+    assert len(lines) == 2  # a finished cell is read, not announced
+
+
 def test_checkpoint_refuses_stages_out_of_pipeline_order(tmp_path):
     cache = Cache(tmp_path, progress=False, log=lambda _: None)
     with pytest.raises(ValueError, match="pipeline order"):

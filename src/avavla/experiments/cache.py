@@ -126,10 +126,10 @@ class Checkpoint:
 class Cache:
     """Datasets, checkpoints and cells under `root` (default: the experiments' --out/cache)."""
 
-    def __init__(self, root: str | Path, progress: bool = True, log: Callable[[str], None] = print):
+    def __init__(self, root: str | Path, progress: bool = True, log: Callable[[str], None] | None = None):
         self.root = Path(root)
         self.progress = progress
-        self.log = log
+        self.log = log or _print_now
         self.computed: list[str] = []  # cells computed by this process (the rest were found done)
         self.used: list[dict] = []  # every cell read or computed, in order: {"cell", "seconds"}
 
@@ -215,6 +215,7 @@ class Cache:
             self.used.append({"cell": result["cell"], "seconds": result["cell_seconds"]})
             return result
         folder.mkdir(parents=True, exist_ok=True)
+        self.log(f"cell {kind} ({describe(key)}) -> {folder}")
         atomic_write_text(folder / KEY_JSON, json.dumps(key, indent=2, default=str) + "\n")
         t0 = time.perf_counter()
         result = {
@@ -227,6 +228,30 @@ class Cache:
         self.used.append({"cell": result["cell"], "seconds": result["cell_seconds"]})
         self.log(f"cell {kind} done in {result['cell_seconds']:.1f} s -> {folder}")
         return json.loads(done.read_text())
+
+
+def describe(key: dict) -> str:
+    """A cell key in one line for logs: its set scalar fields and perturbations, not the checkpoint hash."""
+    parts: list[str] = []
+
+    def walk(d: dict) -> None:
+        for name, value in d.items():
+            if name == "checkpoint" or value is None or value == [] or value == {}:
+                continue
+            if isinstance(value, dict):
+                walk(value)
+            elif name == "perturbations":
+                parts.append("perturbations=" + ",".join(":".join(map(str, p)) for p in value))
+            else:
+                parts.append(f"{name}={value}")
+
+    walk(key)
+    return " ".join(parts)
+
+
+def _print_now(msg: str) -> None:
+    """The default log: printed at once, so a redirected long run shows where it is (stdout is block-buffered)."""
+    print(msg, flush=True)
 
 
 def _json_default(x):
