@@ -156,3 +156,20 @@ def test_an_unknown_field_suggests_the_nearest_name(capsys):
     with pytest.raises(SystemExit) as exit_:  # a value __post_init__ refuses, with the values named
         cli_main(["--model.n-action-steps", "9", "--print-config"])
     assert exit_.value.code == 2 and "n_action_steps=9 > chunk_size=8" in capsys.readouterr().err
+
+
+def test_resume_without_config_continues_the_runs_own_config(tmp_path, capsys):
+    """`avavla train --stage ppo --out RUN --resume` trains what RUN was trained with, not the default preset."""
+    run = tmp_path / "run"
+    run.mkdir()
+    saved = TrainConfig.preset_config("tiny").override({"data.root": "data/mine", "bc.steps": 7, "out_dir": str(run)})
+    saved.save(run / "train_config.json")
+    resumed = _printed(capsys, "--stage", "ppo", "--out", str(run), "--resume")
+    assert resumed == json.loads((run / "train_config.json").read_text())
+    assert _printed(capsys, "--out", str(run), "--resume", "--set", "bc.steps=9")["bc"]["steps"] == 9  # on top
+    assert _printed(capsys, "--out", str(run))["data"]["root"] != "data/mine"  # without --resume: the preset
+    other = tmp_path / "other.json"
+    TrainConfig.preset_config("tiny").override({"data.root": "data/other"}).save(other)
+    assert _printed(capsys, "--out", str(run), "--resume", "--config", str(other))["data"]["root"] == "data/other"
+    fresh = _printed(capsys, "--out", str(tmp_path / "new"), "--resume")  # no train_config.json there: the preset
+    assert fresh["data"]["root"] == TrainConfig.preset_config("small").data.root

@@ -5,11 +5,12 @@
     avavla train --set bc.steps=200 --set 'model.cameras=["corner2"]'  # the compact form: JSON values
     avavla train --config configs/mt10.json --print-config        # the resolved config (train_config.json)
     avavla train --policy cot --config configs/mt10.json --out runs/mt10_cot  # the explicit-CoT baseline (BC)
-    avavla train --stage ppo --out runs/mt10 --resume             # continue after a kill
+    avavla train --stage ppo --out runs/mt10 --resume             # continue after a kill (runs/mt10's own config)
     torchrun --nproc-per-node 2 -m avavla.cli train --stage bc    # DDP (gloo on CPU, nccl on CUDA)
 
 The defaults `--help` shows are those of --config, --preset, --policy and --set, which are read
-first; the field flags apply on top of them.
+first; the field flags apply on top of them. With --resume and no --config, the run folder's own
+train_config.json is the config (when it has one), so a resumed run continues what it was training.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
@@ -74,14 +76,26 @@ def base_config(config: str | None, preset: str | None, policy: str | None, sets
     return cfg.override(parse_sets(sets))
 
 
+def resumed_config(out: str | None) -> str | None:
+    """A run folder's train_config.json, which --resume without --config continues; None if there is none."""
+    path = Path(out) / "train_config.json" if out else None
+    if path is None or not path.is_file():
+        return None
+    print(f"avavla train: resuming {out} with its own config {path} (--config FILE to use another)", file=sys.stderr)
+    return str(path)
+
+
 def parse_command(argv: list[str]) -> TrainCommand:
     """argv -> the command, its config resolved (tyro's own errors exit 2, with the nearest flag names)."""
     first = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     for name in ("--config", "--preset", "--policy"):
         first.add_argument(name)
     first.add_argument("--set", action="append", default=[])
+    first.add_argument("--out", "--out-dir", dest="out")
+    first.add_argument("--resume", action="store_true")
     known, _ = first.parse_known_args(argv)
-    base = base_config(known.config, known.preset, known.policy, known.set)
+    config = known.config or resumed_config(known.out if known.resume else None)
+    base = base_config(config, known.preset, known.policy, known.set)
     first_line, *_, precedence = __doc__.strip().split("\n\n")
     return tyro.cli(
         TrainCommand,

@@ -16,6 +16,7 @@ from typing import Annotated
 import tyro
 
 from avavla.config import AVAConfig, config_class, config_for_policy, policy_name
+from avavla.utils.io import atomic_write_text
 from avavla.utils.names import lookup, unknown_name_error
 
 STAGES = ("bc", "warmup", "ppo", "calibrate")
@@ -422,7 +423,7 @@ class TrainConfig:
         return policy_name(self.model)
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
     @classmethod
     def load(cls, path: str | Path) -> TrainConfig:
