@@ -5,6 +5,8 @@ PY      ?= python3
 VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
+# extra arguments of the torch install, e.g. --index-url https://download.pytorch.org/whl/cpu (see $(STAMP) below)
+TORCH_PIP_ARGS ?=
 
 export MUJOCO_GL ?= osmesa
 export GALLIUM_DRIVER ?= llvmpipe
@@ -20,8 +22,10 @@ sysdeps:
 
 $(STAMP): pyproject.toml | sysdeps
 	test -d $(VENV) || $(PY) -m venv $(VENV)
-	# torch first: 2.13.0 is a CPU wheel; an unpinned torch would pull a multi-GB CUDA build
-	$(BIN)/pip install -q torch==2.13.0
+	# torch first, pinned: pip takes a local 2.13.0 CPU wheel where its find-links has one (this project's CI
+	# machines). PyPI's Linux torch is the CUDA build (~3 GB); on a CPU-only machine without that wheel run
+	# `make test TORCH_PIP_ARGS="--index-url https://download.pytorch.org/whl/cpu"`
+	$(BIN)/pip install -q torch==2.13.0 $(TORCH_PIP_ARGS)
 	$(BIN)/pip install -q -e ".[sim,hf,serve,plot,dev]"
 	touch $(STAMP)
 

@@ -428,7 +428,13 @@ def cli_main(argv: list[str]) -> int:
     ap.add_argument("--warmup", type=int, default=20)
     ap.add_argument("--adaptive-depth", type=int, default=2, help="scheduled exit depth for a fresh model's gate")
     ap.add_argument("--cot", help="a trained CoT baseline's checkpoint (default: a fresh one on the policy's config)")
-    ap.add_argument("--cot-tokens", type=int, help="tokens a fresh CoT decoder writes (default: the labels' median)")
+    ap.add_argument(
+        "--cot-tokens",
+        type=int,
+        help="tokens the CoT writes per call: a fresh decoder's count (default: the labels' median), or, with "
+        "--cot, the mean its closed-loop evaluation wrote (a trained decoder on the bench's fake observations "
+        "may never write <eos> and would run to its token limit)",
+    )
     ap.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's choice)")
     ap.add_argument("--json", help="write every figure to this JSON file")
     args = ap.parse_args(argv)
