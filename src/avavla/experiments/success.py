@@ -26,7 +26,7 @@ from avavla.experiments.variants import MAX_DEPTH, RECIPES, ROWS
 
 K_NOTE = (
     "depth K = the model's K_max (config.max_steps); 'gate' rows exit when g_omega(z) > the tau that "
-    "Stage 4 certified (risk control, DESIGN.md section 2), which may differ from the paper's 0.55"
+    "Stage 4 certified (Learn-then-Test risk control, training/risk.py), which may differ from the paper's 0.55"
 )
 
 
