@@ -25,3 +25,19 @@ def test_cli_suites_error_names_the_choices(tmp_path):
     with pytest.raises(SystemExit, match=r"suites \['mt100'\].*\['mt10', 'mt50'\].*not among them"):
         cli_main(["main", "--scale", "full", "--suites", "mt100", "--out", str(tmp_path)])
     assert not any(tmp_path.iterdir())  # refused before anything ran
+
+
+def test_results_record_the_commit_the_run_started_on(tmp_path, monkeypatch):
+    """An experiment runs for hours; commits made meanwhile are not the code it imported."""
+    import avavla.experiments.runner as runner
+
+    heads = iter(["commit-at-start", "commit-later"])
+    monkeypatch.setattr(runner, "git_commit", lambda: next(heads))
+
+    def body(ctx):
+        runner.git_commit()  # someone commits while the experiment runs
+        return runner.Result(rows={}, table="| a |\n| --- |\n")
+
+    exp = runner.Experiment("fake", "a fake", "tab:none", body)
+    results = runner.run_experiment(exp, SCALES["demo"], (0,), tmp_path, progress=False)
+    assert results["git_commit"] == "commit-at-start"

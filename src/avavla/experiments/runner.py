@@ -184,6 +184,7 @@ def run_experiment(
     folder.mkdir(parents=True, exist_ok=True)
     cache = cache or Cache(out / "cache", progress=progress)
     started, t0 = datetime.datetime.now().isoformat(timespec="seconds"), time.perf_counter()
+    commit = git_commit()  # the code this run imports now, not the checkout's HEAD hours later
     n_before, used_before = len(cache.computed), len(cache.used)
     ctx = Context(scale, seeds, folder, cache, progress)
     result = exp.run(ctx)
@@ -200,7 +201,7 @@ def run_experiment(
         "eval_max_steps": scale.eval_max_steps,
         "command": command
         or f"avavla experiment {exp.name} --scale {scale.name} --seeds {','.join(map(str, seeds))} --out {out}",
-        "git_commit": git_commit(),
+        "git_commit": commit,
         "machine": machine(),
         "started": started,
         "seconds": time.perf_counter() - t0,
