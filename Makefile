@@ -5,7 +5,7 @@ PY      ?= python3
 VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
-# extra arguments of the torch install, e.g. --index-url https://download.pytorch.org/whl/cpu (see $(STAMP) below)
+# extra arguments of the torch install (why and an example: the $(STAMP) recipe below)
 TORCH_PIP_ARGS ?=
 
 export MUJOCO_GL ?= osmesa

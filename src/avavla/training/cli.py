@@ -78,8 +78,7 @@ def base_config(config: str | None, preset: str | None, policy: str | None, sets
 
 def resumed_config(out: str | None) -> str | None:
     """A run folder's train_config.json, which --resume without --config continues; None if there is none."""
-    path = Path(out) / "train_config.json" if out else None
-    if path is None or not path.is_file():
+    if not out or not (path := Path(out) / "train_config.json").is_file():
         return None
     print(f"avavla train: resuming {out} with its own config {path} (--config FILE to use another)", file=sys.stderr)
     return str(path)
