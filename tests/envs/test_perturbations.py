@@ -3,13 +3,17 @@ import numpy as np
 import pytest
 
 from avavla.envs import PERTURBATIONS, EnvConfig, MetaWorldEnv, PerturbationSpec, make_env, make_perturbation
-from avavla.envs.perturbations import EMBODIMENT_PROXIES, ROBUSTNESS, object_bodies
+from avavla.envs.perturbations import EMBODIMENT_PROXIES, ROBUSTNESS, cache_key, object_bodies, spec_text
 
 pytestmark = pytest.mark.sim
 
 IMG = "observation.images.corner2"
 VISUAL = ["lighting", "texture", "camera_pose"]
-PHYSICAL = {"object_mass": "body_mass", "joint_friction": "dof_frictionloss"}
+PHYSICAL_FIELDS = [
+    ("object_mass", "body_mass"),
+    ("joint_friction", "dof_frictionloss"),
+    ("joint_friction", "dof_damping"),
+]
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +37,7 @@ def test_visual_changes_pixels_and_severity_zero_does_not(base, name):
     assert np.abs(on[IMG].astype(int) - clean).mean() > 1.0
 
 
-@pytest.mark.parametrize("name, field", PHYSICAL.items())
+@pytest.mark.parametrize("name, field", PHYSICAL_FIELDS)
 def test_physical_changes_model_and_severity_zero_does_not(base, name, field):
     nominal = getattr(base.model, field).copy()
     off, _ = _first_obs(name, 0)
@@ -54,6 +58,23 @@ def test_object_mass_only_touches_objects(base):
     np.testing.assert_array_equal(env.unwrapped.model.body_mass[~mask], base.model.body_mass[~mask])
 
 
+@pytest.mark.parametrize("severity", [1, 3, 5])
+def test_objects_get_heavier_and_joints_stiffer_by_the_stated_factors(base, severity):
+    jitter = 1 + 0.05 * severity
+    heavy, _ = _first_obs("object_mass", severity)
+    ids = object_bodies(base.model)
+    mass = heavy.unwrapped.model.body_mass[ids] / base.model.body_mass[ids]
+    assert np.all(mass >= (1 + severity) ** 2 / jitter - 1e-9) and np.all(mass <= (1 + severity) ** 2 * jitter + 1e-9)
+    np.testing.assert_allclose(
+        heavy.unwrapped.model.body_inertia[ids] / base.model.body_inertia[ids], mass[:, None].repeat(3, 1)
+    )
+    stiff, _ = _first_obs("joint_friction", severity)
+    damped = base.model.dof_damping > 0  # hinge and slide joints (the free joints of objects have none)
+    ratio = stiff.unwrapped.model.dof_damping[damped] / base.model.dof_damping[damped]
+    assert np.all(ratio >= (1 + severity) / jitter - 1e-9) and np.all(ratio <= (1 + severity) * jitter + 1e-9)
+    assert np.ptp(ratio) > 0  # each joint draws its own factor
+
+
 def test_episode_seed_reproduces_the_perturbation():
     a, obs_a = _first_obs("lighting", 4, seed=7)
     b, obs_b = _first_obs("lighting", 4, seed=7)
@@ -72,6 +93,20 @@ def test_action_noise_changes_actions():
     np.testing.assert_array_equal(off.last_action, action)
     assert not np.allclose(on.last_action, action)
     assert np.all(np.abs(on.last_action) <= 1.0)
+    noise = make_perturbation(Recorder(length=10_000), "action_noise=2")  # std 0.15 * 2, before clipping
+    noise.reset(seed=0)
+    for _ in range(2_000):
+        noise.step(np.zeros(4))
+    assert np.std(noise.unwrapped.actions) == pytest.approx(0.3, rel=0.05)
+
+
+def test_a_redefined_perturbation_gets_new_cache_keys_and_says_so_in_results():
+    assert cache_key("lighting", 3.0) == ["lighting", 3.0]  # first definitions keep the keys they had
+    for name in ("object_mass", "joint_friction", "action_noise"):  # redefined: revision 2
+        assert PERTURBATIONS[name].revision == 2
+        assert cache_key(name, 3.0) == [name, 3.0, 2]
+    assert spec_text("object_mass=3") == "object_mass=3:0 (revision 2)"
+    assert spec_text(PerturbationSpec("texture", 1.5, 7)) == "texture=1.5:7"
 
 
 @pytest.mark.parametrize("delay", [0, 2])

@@ -1,7 +1,7 @@
 """Robustness perturbations (the paper's LIBERO+ dimensions) and embodiment proxies as gymnasium wrappers.
 
 Each wrapper takes a `severity` in [0, MAX_SEVERITY] (0 changes nothing; magnitudes grow
-linearly) and a `seed`. Random draws are made once per episode at reset, from an RNG keyed
+with it, as each class states) and a `seed`. Random draws are made once per episode at reset, from an RNG keyed
 by (perturbation seed, episode seed), so an evaluation episode sees the same perturbation
 every time it is rerun. Model edits are applied to nominal values captured from the live
 model, so they never accumulate across episodes, and are redone when `set_task` swaps the model.
@@ -43,6 +43,8 @@ class PerturbationSpec:
 
 class Perturbation(gym.Wrapper):
     """Base: validates severity, owns the per-episode RNG, calls `_perturb` before each reset."""
+
+    revision = 1  # raised whenever what a severity means changes, so cached results of the old meaning go stale
 
     def __init__(self, env: gym.Env, severity: float = 1.0, seed: int = 0):
         super().__init__(env)
@@ -144,28 +146,47 @@ def object_bodies(model) -> np.ndarray:
     )
 
 
+def _jitter(rng: np.random.Generator, n: int, severity: float) -> np.ndarray:
+    """(n,) log-uniform factors in [1/(1+0.05s), 1+0.05s]: per-item variety that vanishes with the severity."""
+    return np.exp(rng.uniform(-1, 1, n) * np.log1p(0.05 * severity))
+
+
 class ObjectMassPerturbation(ModelPerturbation):
-    """Scales object masses (and inertias) log-uniformly within [1/(1+0.5s), 1+0.5s]."""
+    """Makes objects heavier: mass and inertia x (1+s)^2, times a log-uniform draw in [1/(1+0.05s), 1+0.05s]
+    per object.
+
+    Meta-World's arm is moved by a mocap weld, so lighter objects and up to 3.5x heavier ones (revision 1's
+    range) change nothing; from ~10x a grasped or pushed object slips (at 16x the scripted experts fall from
+    49 to 43 of 50 MT10 episodes, peg-insert-side to 0 of 5)."""
 
     fields = ("body_mass", "body_inertia")
+    revision = 2
 
     def _edit(self, model, arrays, rng):
         ids = _object_ids(self.env, model)
-        scale = np.exp(rng.uniform(-1, 1, len(ids)) * np.log1p(0.5 * self.severity))  # (n_obj,)
+        scale = (1 + self.severity) ** 2 * _jitter(rng, len(ids), self.severity)  # (n_obj,)
         arrays["body_mass"][ids] *= scale
         arrays["body_inertia"][ids] *= scale[:, None]
 
 
 class JointFrictionPerturbation(ModelPerturbation):
-    """Adds dry friction of 0.05*severity (x U[0.5, 1.5]) to every hinge and slide joint."""
+    """Joint friction of every hinge and slide joint (arm, fingers, doors, drawers, windows): viscous damping
+    x (1+s), times a log-uniform draw in [1/(1+0.05s), 1+0.05s] per joint, plus dry friction of 0.05*s
+    (x U[0.5, 1.5]).
 
-    fields = ("dof_frictionloss",)
+    Dry friction alone (revision 1) changes nothing up to frictionloss 20: the mocap weld drags the arm and
+    the objects' joints through it. Damping slows the arm and the gripper's closing, which matters: at 3x
+    the scripted experts fall from 49 to 43 of 50 MT10 episodes."""
+
+    fields = ("dof_frictionloss", "dof_damping")
+    revision = 2
 
     def _edit(self, model, arrays, rng):
         import mujoco
 
         hinge_slide = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
         dofs = np.array([model.jnt_dofadr[j] for j in range(model.njnt) if model.jnt_type[j] in hinge_slide])
+        arrays["dof_damping"][dofs] *= (1 + self.severity) * _jitter(rng, len(dofs), self.severity)
         arrays["dof_frictionloss"][dofs] += 0.05 * self.severity * rng.uniform(0.5, 1.5, len(dofs))
 
 
@@ -180,12 +201,15 @@ def validate_action(env: gym.Env, action) -> np.ndarray:
 
 
 class ActionNoisePerturbation(Perturbation):
-    """Adds N(0, (0.05*severity)^2) to each action component, clipped back to [-1, 1]."""
+    """Adds N(0, (0.15*severity)^2) to each action component, clipped back to [-1, 1] (revision 1: 0.05*severity,
+    which closed-loop policies absorb: MT10 BC 89% at its maximum against 92% clean)."""
+
+    revision = 2
 
     def step(self, action):
         action = validate_action(self.env, action)
         if self.severity > 0:
-            action = np.clip(action + self._rng.normal(0, 0.05 * self.severity, action.shape), -1.0, 1.0)
+            action = np.clip(action + self._rng.normal(0, 0.15 * self.severity, action.shape), -1.0, 1.0)
         self.last_action = action  # what the simulator received
         return self.env.step(action)
 
@@ -264,6 +288,21 @@ def make_perturbation(env: gym.Env, spec: PerturbationSpec | str) -> Perturbatio
     if isinstance(spec, str):
         spec = PerturbationSpec.parse(spec)
     return lookup("perturbation", spec.name, PERTURBATIONS)(env, spec.severity, spec.seed)
+
+
+def cache_key(name: str, severity: float) -> list:
+    """A perturbation's part of a result's cache key: [name, severity], and its revision when past the first
+    (results computed before a definition changed keep their keys; those after it get new ones)."""
+    revision = lookup("perturbation", name, PERTURBATIONS).revision
+    return [name, severity] if revision == 1 else [name, severity, revision]
+
+
+def spec_text(spec: PerturbationSpec | str) -> str:
+    """'object_mass=3:0 (revision 2)': what a result file records of a perturbation (the revision past the first)."""
+    if isinstance(spec, str):
+        spec = PerturbationSpec.parse(spec)
+    revision = lookup("perturbation", spec.name, PERTURBATIONS).revision
+    return f"{spec.name}={spec.severity:g}:{spec.seed}" + (f" (revision {revision})" if revision > 1 else "")
 
 
 def apply_perturbations(env: gym.Env, specs) -> gym.Env:

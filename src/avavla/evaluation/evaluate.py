@@ -352,5 +352,7 @@ def _check_args(episodes_per_task: int, n_envs: int, max_steps: int, n_videos: i
 
 def _cfg_json(cfg) -> dict:
     out = dataclasses.asdict(cfg)
-    out["perturbations"] = [str(p) for p in cfg.perturbations]
+    from avavla.envs.perturbations import spec_text
+
+    out["perturbations"] = [spec_text(p) for p in cfg.perturbations]
     return out

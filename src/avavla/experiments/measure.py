@@ -23,6 +23,8 @@ LABEL_KEYS = ("label.ee_pos", "label.gripper_closed", "label.progress", "label.p
 
 # ---------------------------------------------------------------------------- evaluation
 def evaluation_cell(ctx, row: Row, seed: int, suite, perturbations: tuple, n_envs: int) -> dict:
+    from avavla.envs.perturbations import cache_key
+
     ckpt = ctx.checkpoint(row.recipe, seed, suite)
     scale = ctx.scale
     key = {
@@ -32,7 +34,7 @@ def evaluation_cell(ctx, row: Row, seed: int, suite, perturbations: tuple, n_env
         "seed": seed,
         "episodes_per_task": scale.eval_episodes,
         "max_steps": scale.eval_max_steps,
-        "perturbations": [list(p) for p in perturbations],
+        "perturbations": [cache_key(*p) for p in perturbations],
         "n_envs": n_envs,
     }
 
