@@ -53,15 +53,16 @@ MT10_SETS = {
     "calibrate.steps": 300,
 }
 MT50_SETS = {**MT10_SETS, "bc.steps": 20000, "bc.ckpt_every": 1000, "warmup.steps": 1000, "warmup.ckpt_every": 500}
-# the paper's LIBERO+ dimensions at severities (0..5, envs/perturbations.py) that visibly change the task
+# the paper's LIBERO+ dimensions at severities (0..5, envs/perturbations.py) that visibly change the task without
+# flooring it, sized on MT10's BC policy (docs/paper_tables.md, robustness): texture at 1 or more takes it to 10-16%
 SEVERITIES = {
     "lighting": 3.0,
-    "texture": 3.0,
+    "texture": 0.5,
     "camera_pose": 2.0,
-    "object_mass": 4.0,
-    "joint_friction": 4.0,
-    "action_noise": 3.0,
-    "observation_delay": 2.0,
+    "object_mass": 3.0,
+    "joint_friction": 3.0,
+    "action_noise": 4.0,
+    "observation_delay": 5.0,
 }
 # embodiment proxies of the transfer experiment: gain 0.7, xy rotated by 18 degrees, control at half rate
 PROXIES = {"action_gain": 3.0, "action_rotation": 3.0, "control_rate": 1.0}
