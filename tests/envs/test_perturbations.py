@@ -37,6 +37,19 @@ def test_visual_changes_pixels_and_severity_zero_does_not(base, name):
     assert np.abs(on[IMG].astype(int) - clean).mean() > 1.0
 
 
+def test_texture_grows_with_severity_and_leaves_material_geoms_to_their_material(base):
+    clean = base.reset(seed=0)[0][IMG].astype(int)
+    change = {}
+    for severity in (0.1, 3):
+        env, obs = _first_obs("texture", severity)
+        change[severity] = np.abs(obs[IMG].astype(int) - clean).mean()
+        model = env.unwrapped.model
+        with_material = model.geom_matid >= 0
+        # a geom whose rgba leaves MuJoCo's default is drawn in that rgba, not its material's colour
+        np.testing.assert_array_equal(model.geom_rgba[with_material], base.model.geom_rgba[with_material])
+    assert change[0.1] < 1.0 < change[3]  # revision 1 repainted every material geom grey at any severity
+
+
 @pytest.mark.parametrize("name, field", PHYSICAL_FIELDS)
 def test_physical_changes_model_and_severity_zero_does_not(base, name, field):
     nominal = getattr(base.model, field).copy()
@@ -102,11 +115,11 @@ def test_action_noise_changes_actions():
 
 def test_a_redefined_perturbation_gets_new_cache_keys_and_says_so_in_results():
     assert cache_key("lighting", 3.0) == ["lighting", 3.0]  # first definitions keep the keys they had
-    for name in ("object_mass", "joint_friction", "action_noise"):  # redefined: revision 2
+    for name in ("texture", "object_mass", "joint_friction", "action_noise"):  # redefined: revision 2
         assert PERTURBATIONS[name].revision == 2
         assert cache_key(name, 3.0) == [name, 3.0, 2]
     assert spec_text("object_mass=3") == "object_mass=3:0 (revision 2)"
-    assert spec_text(PerturbationSpec("texture", 1.5, 7)) == "texture=1.5:7"
+    assert spec_text(PerturbationSpec("lighting", 1.5, 7)) == "lighting=1.5:7"
 
 
 @pytest.mark.parametrize("delay", [0, 2])

@@ -99,14 +99,22 @@ class LightingPerturbation(ModelPerturbation):
 
 
 class TexturePerturbation(ModelPerturbation):
-    """Recolours every material (textures are multiplied by it) and untextured geom: +-15%*severity per channel."""
+    """Recolours every material (textures are multiplied by it) and every geom without one: +-15%*severity per
+    channel.
+
+    MuJoCo draws a geom that has a material in the material's colour only while the geom's own rgba is exactly
+    the default (0.5, 0.5, 0.5, 1): revision 1 jittered those rgbas too, so any severity above 0 repainted the
+    table, walls and floor in flat 50% grey (a mean pixel change of ~40 of 255 already at severity 0.5, against
+    ~7 for lighting 3). Revision 2 leaves a material's geoms to their material."""
 
     fields = ("mat_rgba", "geom_rgba")
+    revision = 2
 
     def _edit(self, model, arrays, rng):
-        for arr in arrays.values():
-            jitter = 1 + rng.uniform(-1, 1, (arr.shape[0], 3)) * 0.15 * self.severity  # (n, 3)
-            arr[:, :3] = np.clip(arr[:, :3] * jitter, 0.0, 1.0)
+        bare = np.flatnonzero(model.geom_matid < 0)  # geoms coloured by their own rgba
+        for arr, rows in ((arrays["mat_rgba"], np.arange(model.nmat)), (arrays["geom_rgba"], bare)):
+            jitter = 1 + rng.uniform(-1, 1, (len(rows), 3)) * 0.15 * self.severity  # (n, 3)
+            arr[rows, :3] = np.clip(arr[rows, :3] * jitter, 0.0, 1.0)
 
 
 class CameraPosePerturbation(ModelPerturbation):
