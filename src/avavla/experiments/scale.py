@@ -54,10 +54,10 @@ MT10_SETS = {
 }
 MT50_SETS = {**MT10_SETS, "bc.steps": 20000, "bc.ckpt_every": 1000, "warmup.steps": 1000, "warmup.ckpt_every": 500}
 # the paper's LIBERO+ dimensions at severities (0..5, envs/perturbations.py) that visibly change the task without
-# flooring it, sized on MT10's BC policy (docs/paper_tables.md, robustness): texture at 1 or more takes it to 10-16%
+# flooring it, sized on MT10's BC policy (docs/paper_tables.md, robustness; texture 5 takes it to 24%)
 SEVERITIES = {
     "lighting": 3.0,
-    "texture": 0.5,
+    "texture": 3.0,
     "camera_pose": 2.0,
     "object_mass": 3.0,
     "joint_friction": 3.0,
