@@ -13,7 +13,8 @@ export GALLIUM_DRIVER ?= llvmpipe
 
 .PHONY: demo test test-slow test-lerobot lint sysdeps bench clean mt10 mt50
 
-# OSMesa for off-screen MuJoCo rendering without a GPU (CPU_NOTES: EGL fails here), ffmpeg for videos.
+# OSMesa for off-screen MuJoCo rendering without a GPU, where EGL fails (docs/architecture.md, "Machine facts");
+# ffmpeg for videos.
 sysdeps:
 	@if ! ldconfig -p | grep -q libOSMesa; then \
 	  SUDO=$$( [ "$$(id -u)" = 0 ] || echo sudo ); \

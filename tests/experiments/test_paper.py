@@ -46,7 +46,7 @@ def row_numbers(lines: list[str], row: str) -> list[float]:
     return [float(x) for x in re.findall(r"-?\d+(?:\.\d+)?", rest)]
 
 
-@pytest.mark.skipif(TEX is None, reason="paper/ava_vla.tex is not beside this checkout")
+@pytest.mark.skipif(TEX is None, reason="needs the paper's LaTeX source, ava_vla.tex, in this checkout's paper/")
 def test_every_paper_number_is_in_its_table():
     tex = TEX.read_text()
     checked = 0

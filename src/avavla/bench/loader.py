@@ -90,7 +90,7 @@ def build_policy_step(ds: DemoDataset, root: str, preset: str):
 
 
 class _StandIn(torch.nn.Module):
-    """4 conv layers + MLP regressing the action chunk (the CPU_NOTES reference step)."""
+    """4 conv layers + MLP regressing the action chunk (the reference step of docs/architecture.md, "Machine facts")."""
 
     def __init__(self, ds: DemoDataset):
         super().__init__()

@@ -6,7 +6,8 @@ Work is split into episode slots (task, k). A worker tries seeds for its slot un
 succeeds (at most --max-attempts), writes the episode as a shard under `<out>.partial/`, and
 failed attempts are counted. Killed runs leave only `<out>.partial/`, never a folder at `<out>`;
 rerunning the same command keeps the finished shards and does the rest, a different command
-starts over. Workers are spawned, not forked: fork hangs inside OSMesa (shared/CPU_NOTES.md).
+starts over. Workers are spawned, not forked: fork hangs inside OSMesa (docs/architecture.md,
+"Machine facts").
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ PHASES = ("reach", "grasp", "move", "place")
 XYZ = ["x", "y", "z"]
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
 ACTION_NAMES = ["delta_x", "delta_y", "delta_z", "grab_effort"]
-FULL_STATE_DIM = 39  # metaworld's observation vector, layout in shared/CPU_NOTES.md
+FULL_STATE_DIM = 39  # metaworld's observation vector: [0:3] hand, [3] gripper, [4:7] object, [36:39] goal
 
 
 def image_key(camera: str) -> str:

@@ -4,7 +4,7 @@ Observation (a `gymnasium.spaces.Dict`):
   "observation.images.<cam>"  uint8 (H, W, 3) per camera in `EnvConfig.cameras`
   "observation.state"         float32 (4,) = end-effector xyz + gripper opening (1.0 = open)
 Object and goal positions are privileged: they ride in info["privileged"], never in the
-observation (DESIGN.md section 3).
+observation (docs/architecture.md, section 3).
 """
 
 from __future__ import annotations
@@ -36,7 +36,8 @@ class EnvConfig:
     max_steps: int = 500  # episode length before truncation (the MT50 protocol uses 500)
     seed: int | None = None  # seed of the first reset when reset() gets none; fixes object/goal positions
     instruction: str | None = None  # replaces the built-in instruction of `task`
-    # corner2 at its native fovy 60 shows a puck as ~2 px at 64x64; 30 makes objects ~4x larger (CPU_NOTES)
+    # corner2 at its native fovy 60 shows a puck as ~2 px at 64x64; 30 makes objects ~4x larger (measured:
+    # docs/architecture.md, "Machine facts")
     fovy: dict[str, float] = field(default_factory=lambda: {"corner2": 30.0})
     perturbations: tuple = ()  # PerturbationSpec or "name=severity" strings, applied in order by make_env
     # success ends the episode (terminated=True); False keeps stepping to max_steps with info["success"]
@@ -198,7 +199,8 @@ class MetaWorldEnv(gym.Env):
         return obs
 
     def _info(self, state: np.ndarray, success: bool) -> dict[str, Any]:
-        # 39-d layout (CPU_NOTES): [0:3] hand, [3] gripper, [4:7] object, [36:39] goal.
+        # 39-d layout (metaworld 3.1.1): [0:3] hand, [3] gripper, [4:7] object, [36:39] goal
+        # (docs/architecture.md, "Machine facts").
         privileged = {
             "hand_pos": state[0:3].copy(),
             "obj_pos": state[4:7].copy(),

@@ -1,8 +1,9 @@
 """Off-screen camera rendering tuned for CPU speed.
 
 Import this module before anything imports `mujoco`: MuJoCo picks its GL backend at import.
-Measured on 2 CPU cores (shared/CPU_NOTES.md): gymnasium's default rgb_array path renders
-~9.5 frames/s; a `mujoco.Renderer` with shadows, reflections and MSAA off renders ~128 at 64x64.
+Measured on the project's 2-core machine (docs/architecture.md, "Machine facts"): gymnasium's
+default rgb_array path renders ~9.5 frames/s; a `mujoco.Renderer` with shadows, reflections and
+MSAA off renders ~128 at 64x64.
 """
 
 from __future__ import annotations

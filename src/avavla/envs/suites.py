@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from avavla.utils.names import unknown_name_error
 
-# Difficulty groups as published with the Meta-World MT50 VLA protocol (DESIGN.md section 3).
+# Difficulty groups as published with the Meta-World MT50 VLA protocol (docs/architecture.md, section 3).
 GROUPS: dict[str, tuple[str, ...]] = {
     "easy": (
         "button-press",

@@ -1,7 +1,8 @@
 """Vectorised Meta-World envs: one process per env with the spawn start method.
 
 The default fork start method hangs with OSMesa (threads inside the GL library), so workers
-are spawned (CPU_NOTES: 2 spawned workers ~148 frames/s vs ~92 for one env in-process).
+are spawned (measured on the project's 2-core machine: 2 spawned workers ~148 frames/s vs ~92 for
+one env in-process; docs/architecture.md, "Machine facts").
 """
 
 from __future__ import annotations

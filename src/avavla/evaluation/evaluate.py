@@ -1,6 +1,6 @@
 """Success-rate evaluation of a policy on a Meta-World or LIBERO suite, over vector envs in lockstep.
 
-Protocol (DESIGN.md section 3): N episodes per task, up to 500 steps, success = the env's
+Protocol (docs/architecture.md, section 3): N episodes per task, up to 500 steps, success = the env's
 `success` flag at any step; results per task, per difficulty group and overall, where
 `pc_success_group_mean` is the unweighted mean over groups that published tables report.
 Episode seeds come from `avavla.envs.seeding.eval_episode_seed`, disjoint from collection seeds.

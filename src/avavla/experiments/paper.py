@@ -1,4 +1,4 @@
-"""The paper's numbers (paper/ava_vla.tex), each with the table it comes from, for the column beside ours.
+"""The numbers of *Think Less, Act Early*, each with the table it comes from, for the column beside ours.
 
 PAPER[experiment][our row][metric] = Value(number, \\label of the table, the paper's row, its column).
 They are LIBERO / CALVIN figures on an A100 with an OpenVLA-OFT backbone; ours are Meta-World on this
@@ -15,7 +15,7 @@ from dataclasses import dataclass
 @dataclass(frozen=True)
 class Value:
     value: float
-    table: str  # \label{...} in ava_vla.tex
+    table: str  # \label{...} of the table in the paper's LaTeX source
     row: str  # the paper's row name
     column: str  # the paper's column name
 

@@ -16,7 +16,8 @@ from avavla.utils.io import atomic_write_text
 
 REPORT_MD = "report.md"
 PREAMBLE = (
-    "Meta-World analogues of the tables of *Think Less, Act Early* (paper/ava_vla.tex), produced by "
+    "Meta-World analogues of the tables of the paper *Think Less, Act Early: Reinforced Latent Reasoning with "
+    "Early Exit in Vision-Language-Action Models*, produced by "
     "`avavla experiment`. The paper's column holds its LIBERO / CALVIN numbers (an OpenVLA-OFT backbone on "
     "an A100); ours are Meta-World runs of this package on the machine below, so compare directions and "
     "ratios, not levels. Success figures are pooled over seeds with their 95% Wilson interval and episode "

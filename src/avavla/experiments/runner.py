@@ -45,7 +45,7 @@ class Result:
 class Experiment:
     name: str
     title: str
-    paper_table: str  # the \\label of the table in paper/ava_vla.tex this regenerates
+    paper_table: str  # the \\label of the paper's table (Think Less, Act Early) this regenerates
     run: Callable[[Context], Result]
 
 

@@ -127,7 +127,7 @@ def notes_md(notes: list[str], tables: list[str]) -> str:
     lines = [""]
     if tables:
         lines.append(
-            "Paper column: " + ", ".join(f"`{t}`" for t in tables) + " in paper/ava_vla.tex (LIBERO / "
+            "Paper column: " + ", ".join(f"`{t}`" for t in tables) + " in *Think Less, Act Early* (LIBERO / "
             "CALVIN, A100, OpenVLA-OFT backbone): compare directions, not levels."
         )
     lines += [f"- {n}" for n in notes]

@@ -2,7 +2,7 @@
 
 o~ is fixed during the K reasoning iterations of a control step, so each attention layer
 projects its keys and values once (`project`) and every iteration only pays for the query
-(DESIGN.md section 1, "The reasoning loop must be cheap").
+(docs/architecture.md, section 1, "The reasoning loop is cheap").
 """
 
 from __future__ import annotations

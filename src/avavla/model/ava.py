@@ -1,6 +1,6 @@
 """AVAModel: encoder psi, latent init, reasoning loop (pi_phi + f_theta + g_omega), action head, critic.
 
-One control step (DESIGN.md section 1):
+One control step (docs/architecture.md, section 1):
     o~ = psi(obs); z_0 = init(o~)
     for k < K: u_k ~ pi_phi(. | z_k, o~); z_{k+1} = z_k + g_theta(z_k, o~, u_k); stop if g_omega(z_{k+1}) > tau
     a ~ pi_psi(. | z_final, o~)

@@ -1,4 +1,4 @@
-"""Critic V(z, o~) for the PPO stage: one value per latent state (DESIGN.md section 2).
+"""Critic V(z, o~) for the PPO stage: one value per latent state (docs/architecture.md, section 2).
 
 It reads the pooled observation beside z: at k = 0 the latent is only an initialisation, and
 the value of a state still depends on what the cameras see.

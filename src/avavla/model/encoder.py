@@ -1,9 +1,10 @@
 """Multimodal encoder psi: cameras, instruction, proprioception and history -> tokens o~.
 
-Computed once per control step. Where things are must survive it (DESIGN.md section 1, issue 8):
-vision tokens carry a learned embedding of their camera and grid position, and the summary
-`pooled` that init, the action head and the critic read is a linear map of the tokens in their
-order ("flatten"), not a mean that any permutation of the image leaves unchanged ("mean").
+Computed once per control step. Where things are must survive it (docs/architecture.md,
+section 1; issue 8): vision tokens carry a learned embedding of their camera and grid position,
+and the summary `pooled` that init, the action head and the critic read is a linear map of the
+tokens in their order ("flatten"), not a mean that any permutation of the image leaves unchanged
+("mean").
 The instruction's tokens are cached per string in eval mode without autograd: an instruction does not change
 within an episode, so a control step pays only for the images, the state MLP and the history
 projection.

@@ -2,8 +2,9 @@
 
 State: (x - mean) / std. Action: min-max to [-1, 1] (the action heads, the "bins" head above all,
 work in that bounded range). A policy built without stats normalises nothing and says so in
-`has_stats`; stats come from the dataset at training time and from the checkpoint afterwards,
-never from the current config (STYLE.md 5).
+`has_stats`. The rule: normalisation stays outside the model's modules and its statistics inside the
+checkpoint; they come from the dataset at training time and from the checkpoint afterwards, so a
+policy never silently uses stats from the current config.
 """
 
 from __future__ import annotations

@@ -110,7 +110,8 @@ class PPOConfig:
     gae_lambda: float = 0.95  # GAE lambda across control steps
     entropy_coef: float = 0.01  # lambda1 on H(pi_phi): a loss term (default) or the paper's reward
     smoothness_coef: float = 0.1  # lambda2 on ||dz||^2 / latent_dim: a loss term (default) or the paper's reward
-    # "none": reasoning decisions earn no reward and lambda1 / lambda2 act as loss terms (DESIGN.md section 2);
+    # "none": reasoning decisions earn no reward and lambda1 / lambda2 act as loss terms
+    # (docs/architecture.md, section 2);
     # "paper": r_k = -lambda1 H - lambda2 ||dz||^2 as written, which pays the policy to avoid success (issue 9)
     reasoning_reward: str = "none"  # "none": lambda1 / lambda2 are loss terms; "paper": they are rewards r_k
     log_std_floor: float = -2.0  # per-dimension floor on log sigma_u: penalty below it (denoising stops there)

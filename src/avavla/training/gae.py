@@ -1,7 +1,7 @@
 """Generalised advantage estimation (Schulman et al. 2016) with a discount per transition.
 
 Stage 3 flattens each control step into K reasoning decisions u_0..u_{K-1} and one action
-decision a_t (DESIGN.md section 2), so the discount is not one constant: it is 1 between
+decision a_t (docs/architecture.md, section 2), so the discount is not one constant: it is 1 between
 reasoning iterations of one control step and gamma^n from the action decision to the next
 control step's first iteration, n being the env steps the chunk executed.
 """

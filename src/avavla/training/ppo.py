@@ -38,9 +38,9 @@ def ppo_terms(new: Decisions, mb: dict, cfg: PPOConfig, critic_only: bool = Fals
     """(loss terms by name, already weighted: the caller sums them; detached stats) of a minibatch.
 
     With reasoning_reward="none" (default) the entropy and smoothness terms are the regularisers
-    of DESIGN.md section 2 and pi_phi's log sigma is held above log_std_floor; with "paper" they
-    are also the direct gradient of the paper's reward, which depends on the weights through
-    H(pi_phi(. | z_k)) and dz where the score-function term does not see it. Note the sign: the
+    of docs/architecture.md, section 2, and pi_phi's log sigma is held above log_std_floor; with
+    "paper" they are also the direct gradient of the paper's reward, which depends on the weights
+    through H(pi_phi(. | z_k)) and dz where the score-function term does not see it. Note the sign: the
     paper penalises pi_phi's entropy (denoising) where PPO usually adds an entropy bonus.
     Mean-action rollouts leave the action decision out of the clipped objective (it has no
     probability); its reward still reaches the reasoning decisions through GAE.

@@ -1,6 +1,6 @@
 """Stage 3 rollouts: the decision sequence of a control step, the rollout buffer, the env loop.
 
-One control step is K + 1 decisions (DESIGN.md section 2): K reasoning updates u_k ~ pi_phi(. | z_k)
+One control step is K + 1 decisions (docs/architecture.md, section 2): K reasoning updates u_k ~ pi_phi(. | z_k)
 with z_{k+1} = z_k + f_theta(z_k, u_k), then one action chunk a ~ pi_psi(. | z_K) whose first
 n_action_steps actions are executed. Every latent state z_0..z_K has a critic value V(z_k).
 Rewards (paper sec. "RL-based Latent Reasoning Denoising"): iteration k earns

@@ -1,6 +1,6 @@
 """Risk-controlled choice of the exit threshold (Learn then Test, Angelopoulos et al. 2021).
 
-Beyond the paper (DESIGN.md section 2 item 4): instead of picking tau by eye from the sweep, each
+Beyond the paper (docs/architecture.md, section 2, Stage 4): instead of picking tau by eye from the sweep, each
 candidate tau_j is a null hypothesis H_j: R(tau_j) > delta, where R(tau) is the probability that
 the early-exited action chunk differs from the full-depth one by more than epsilon. H_j is tested
 with the exact binomial p-value of its held-out error count. Fixed-sequence testing from the most
