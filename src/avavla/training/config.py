@@ -509,7 +509,8 @@ def _small() -> TrainConfig:
 
 
 def _paper() -> TrainConfig:
-    """The appendix: BC 100K steps at batch 64, warmup 50K, PPO table, 8 reasoning steps."""
+    """The appendix: BC 100K steps at batch 64, warmup 50K, the PPO table; depth as `small`'s (6; the paper's
+    no-exit latency row runs 5.0 iterations)."""
     return TrainConfig(
         model=AVAConfig.preset("paper", action_head="gaussian"),
         bc=SupervisedConfig(steps=100_000, batch_size=64, lr=1e-4, lr_warmup_steps=2000, ckpt_every=5000),
