@@ -89,7 +89,11 @@ CHECKS = {
     "latent-distance": lambda r: all(
         {"mean", "median", "p95", "near_zero_pc"} <= set(r["rows"][k]) for k in ("no_rl", "full", "no_smooth")
     ),
-    "robustness": lambda r: set(r["rows"]) >= {"clean", "lighting", "action_noise", "all shifted"},
+    "robustness": lambda r: (
+        set(r["rows"]) >= {"clean", "lighting", "action_noise", "all shifted"}
+        and r["rows"]["lighting"]["label"] == "lighting (severity 2)"
+        and r["rows"]["action_noise"]["label"] == "action_noise (severity 2, revision 2)"  # redefined: says so
+    ),
     "seeds": lambda r: {"seed_0", "seed_1", "mean"} <= set(r["rows"]) and r["rows"]["mean"]["std"] is not None,
     "transfer": lambda r: (
         {"clean", "action_gain", "all shifted"} <= set(r["rows"]) and any("PROXY" in n for n in r["notes"])

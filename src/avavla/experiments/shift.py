@@ -38,7 +38,7 @@ def _shift_table(ctx, rows, cells, labels: dict[str, str], experiment: str, pape
         by_row = pooled_cells if name == "all shifted" else cells[name]
         rates = {r.key: pooled(by_row[r.key], over_seeds=name != "all shifted") for r in rows}
         diffs = {r.key: paired(ctx, by_row[r.key], by_row["full"]) for r in others}
-        figures[name] = {"rates": rates, "full_minus": diffs}
+        figures[name] = {"label": labels.get(name, name), "rates": rates, "full_minus": diffs}
         paper = paper_rows.get(name)
         table.append(
             [
@@ -59,12 +59,20 @@ def _average(row: str) -> str:
     )
 
 
+def _label(name: str, severity: float) -> str:
+    """'texture (severity 3, revision 2)': a row names its definition's revision past the first."""
+    from avavla.envs.perturbations import PERTURBATIONS
+
+    revision = PERTURBATIONS[name].revision
+    return f"{name} (severity {severity:g}" + (f", revision {revision})" if revision > 1 else ")")
+
+
 def robustness(ctx) -> Result:
     """BC, w/o RL and the full model under the 7 perturbations at the scale's severities, and clean."""
     rows = [ROWS["bc"], ROWS["no_rl"], ROWS["full"]]
     conditions = {"clean": ()} | {name: ((name, sev),) for name, sev in ctx.scale.severities.items()}
     cells = _conditions(ctx, rows, conditions)
-    labels = {name: f"{name} (severity {sev:g})" for name, sev in ctx.scale.severities.items()}
+    labels = {name: _label(name, sev) for name, sev in ctx.scale.severities.items()}
     labels["all shifted"] = "all perturbations (pooled)"
     paper_rows = {name: name for name in ctx.scale.severities} | {"all shifted": "average"}
     figures, table = _shift_table(ctx, rows, cells, labels, "robustness", paper_rows)
@@ -120,7 +128,7 @@ def transfer(ctx) -> Result:
     rows = [ROWS["bc"], ROWS["full"]]
     conditions = {"clean": ()} | {name: ((name, sev),) for name, sev in ctx.scale.proxies.items()}
     cells = _conditions(ctx, rows, conditions)
-    labels = {name: f"{name} (severity {sev:g})" for name, sev in ctx.scale.proxies.items()}
+    labels = {name: _label(name, sev) for name, sev in ctx.scale.proxies.items()}
     labels["all shifted"] = "all proxies (pooled)"
     figures, table = _shift_table(ctx, rows, cells, labels, "transfer", {})
     gain = {m: paper("transfer", "full", m).value - paper("transfer", "bc", m).value for m in ("spatial", "object")}
