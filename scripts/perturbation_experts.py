@@ -17,37 +17,27 @@ import argparse
 import shlex
 import sys
 import time
-import warnings
 
 import numpy as np
 
 
 def expert_success(task: str, perturb: str, episodes: int, max_steps: int) -> tuple[int, float]:
     """(successes, mean steps to success) of `task`'s expert over held-out episode seeds 10,000 + e."""
-    from avavla.data.expert import make_expert
+    from avavla.data.expert import make_expert, run_expert_episode
     from avavla.envs import EnvConfig, make_env
     from avavla.envs.seeding import eval_episode_seed
 
-    env = make_env(
-        EnvConfig(task=task, cameras=(), max_steps=max_steps, perturbations=() if perturb == "clean" else (perturb,))
-    )
-    expert, wins, steps = make_expert(env.unwrapped.task), 0, []
+    perturbations = () if perturb == "clean" else (perturb,)
+    env = make_env(EnvConfig(task=task, cameras=(), max_steps=max_steps, perturbations=perturbations))
+    expert, steps = make_expert(env.unwrapped.task), []
     try:
         for e in range(episodes):
-            _, info = env.reset(seed=eval_episode_seed(0, e))
-            for t in range(max_steps):
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    action = np.clip(expert.get_action(info["privileged"]["full_state"]), -1.0, 1.0).astype(np.float32)
-                _, _, terminated, truncated, info = env.step(action)
-                if info["success"]:
-                    wins, steps = wins + 1, steps + [t + 1]
-                    break
-                if terminated or truncated:
-                    break
+            episode, success = run_expert_episode(env, expert, eval_episode_seed(0, e), max_steps)
+            if success:
+                steps.append(episode.length)
     finally:
         env.close()
-    return wins, float(np.mean(steps)) if steps else float("nan")
+    return len(steps), float(np.mean(steps)) if steps else float("nan")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -63,13 +53,12 @@ def main(argv: list[str] | None = None) -> None:
     from avavla.envs.suites import resolve_suite
 
     tasks = resolve_suite(args.suite)
-    for cond in args.perturb:
-        if cond != "clean":
-            spec_text(PerturbationSpec.parse(cond))  # bad names and severities fail before any episode
+    # parsed (bad names and severities fail) before any episode runs
+    labels = {cond: cond if cond == "clean" else spec_text(PerturbationSpec.parse(cond)) for cond in args.perturb}
     print("command: python scripts/perturbation_experts.py " + shlex.join(sys.argv[1:] if argv is None else argv))
     print(f"| condition | success (of {len(tasks) * args.episodes_per_task}) | mean steps | worst tasks | seconds |")
     print("| --- | --- | --- | --- | --- |")
-    for cond in args.perturb:
+    for cond, label in labels.items():
         t0 = time.perf_counter()
         per_task = {t: expert_success(t, cond, args.episodes_per_task, args.max_steps) for t in tasks}
         wins = sum(w for w, _ in per_task.values())
@@ -77,7 +66,6 @@ def main(argv: list[str] | None = None) -> None:
         worst = ", ".join(
             f"{t.removesuffix('-v3')} {w}" for t, (w, _) in sorted(per_task.items(), key=lambda kv: kv[1][0])[:3]
         )
-        label = cond if cond == "clean" else spec_text(cond)
         print(f"| {label} | {wins} | {steps:.0f} | {worst} | {time.perf_counter() - t0:.0f} |", flush=True)
 
 

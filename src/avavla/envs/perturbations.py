@@ -298,19 +298,24 @@ def make_perturbation(env: gym.Env, spec: PerturbationSpec | str) -> Perturbatio
     return lookup("perturbation", spec.name, PERTURBATIONS)(env, spec.severity, spec.seed)
 
 
+def revision(name: str) -> int:
+    """The revision of perturbation `name`'s definition (1 until what its severities mean changes)."""
+    return lookup("perturbation", name, PERTURBATIONS).revision
+
+
 def cache_key(name: str, severity: float) -> list:
     """A perturbation's part of a result's cache key: [name, severity], and its revision when past the first
     (results computed before a definition changed keep their keys; those after it get new ones)."""
-    revision = lookup("perturbation", name, PERTURBATIONS).revision
-    return [name, severity] if revision == 1 else [name, severity, revision]
+    rev = revision(name)
+    return [name, severity] if rev == 1 else [name, severity, rev]
 
 
 def spec_text(spec: PerturbationSpec | str) -> str:
     """'object_mass=3:0 (revision 2)': what a result file records of a perturbation (the revision past the first)."""
     if isinstance(spec, str):
         spec = PerturbationSpec.parse(spec)
-    revision = lookup("perturbation", spec.name, PERTURBATIONS).revision
-    return f"{spec.name}={spec.severity:g}:{spec.seed}" + (f" (revision {revision})" if revision > 1 else "")
+    rev = revision(spec.name)
+    return f"{spec.name}={spec.severity:g}:{spec.seed}" + (f" (revision {rev})" if rev > 1 else "")
 
 
 def apply_perturbations(env: gym.Env, specs) -> gym.Env:

@@ -61,10 +61,10 @@ def _average(row: str) -> str:
 
 def _label(name: str, severity: float) -> str:
     """'texture (severity 3, revision 2)': a row names its definition's revision past the first."""
-    from avavla.envs.perturbations import PERTURBATIONS
+    from avavla.envs.perturbations import revision
 
-    revision = PERTURBATIONS[name].revision
-    return f"{name} (severity {severity:g}" + (f", revision {revision})" if revision > 1 else ")")
+    rev = revision(name)
+    return f"{name} (severity {severity:g}" + (f", revision {rev})" if rev > 1 else ")")
 
 
 def robustness(ctx) -> Result:
