@@ -45,3 +45,27 @@ def test_cli_runs_an_experiment_and_the_report_renders_it(tiny_scale, out, monke
 def test_report_of_an_empty_folder_says_what_to_run(tmp_path, capsys):
     assert main(["report", str(tmp_path)]) == 2
     assert "run `avavla experiment NAME" in capsys.readouterr().err
+
+
+def test_report_names_a_suite_run_on_its_own_seeds(tmp_path):
+    """`main --suite-seeds mt50=0`: the section's header says which suite ran on fewer seeds."""
+    from avavla.experiments.report import section
+
+    res = {
+        "title": "success per suite",
+        "paper_table": "tab:sota_exps",
+        "scale": "full",
+        "suite": "mt10",
+        "eval_episodes_per_task": 10,
+        "eval_max_steps": 500,
+        "seeds": [0, 1, 2],
+        "suite_seeds": {"mt50": [0]},
+        "seconds": 1.0,
+        "cells_computed": 0,
+        "command": "avavla experiment main --scale full --suite-seeds mt50=0",
+        "claims": [],
+        "plots": [],
+    }
+    text = section("main", res, tmp_path)
+    assert "seeds [0, 1, 2] (mt50: [0])," in text
+    assert "seeds [0, 1, 2]," in section("main", {**res, "suite_seeds": {}}, tmp_path)

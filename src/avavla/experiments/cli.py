@@ -6,6 +6,7 @@
     avavla experiment all --scale demo                         # every experiment, in the paper's order
     avavla experiment probes --scale full --data data/mt10     # train on demonstrations collected before
     avavla experiment main --scale full --suites mt10          # main on MT10 only (MT50 trains for hours)
+    avavla experiment main --scale full --suite-seeds mt50=0   # MT10 on 3 seeds, MT50 on one
 
 Writes OUT/NAME/results.json, table.md and plots/*.png; datasets, checkpoints and finished cells go
 to the cache (OUT/cache, shared by every experiment), so a killed run continues where it stopped and
@@ -40,6 +41,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated suites of the scale to run, the first one the benchmark (default: all of the "
         "scale's; full: mt10,mt50). Only `main` reads more than the first: `main --suites mt10` skips MT50",
     )
+    p.add_argument(
+        "--suite-seeds",
+        action="append",
+        default=[],
+        metavar="SUITE=SEEDS",
+        help="training seeds of a later suite of `main` where they differ from --seeds, e.g. mt50=0 (MT50's BC "
+        "takes ~1 h per seed on 2 cores); repeatable",
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -52,6 +61,21 @@ def parse_seeds(text: str) -> tuple[int, ...]:
     if not seeds or len(set(seeds)) != len(seeds) or min(seeds) < 0:
         raise ValueError(f"--seeds {text!r}: give distinct non-negative integers")
     return seeds
+
+
+def parse_suite_seeds(items: list[str]) -> dict[str, tuple[int, ...]]:
+    out = {}
+    for item in items:
+        name, sep, seeds = item.partition("=")
+        if not sep or not name.strip():
+            raise ValueError(f"--suite-seeds {item!r}: expected SUITE=SEEDS like mt50=0 or mt50=0,1")
+        if name.strip() in out:
+            raise ValueError(f"--suite-seeds: {name.strip()!r} is given twice")
+        try:
+            out[name.strip()] = parse_seeds(seeds)
+        except ValueError as exc:
+            raise ValueError(f"--suite-seeds {item!r}: {exc}") from None
+    return out
 
 
 def list_text() -> str:
@@ -77,6 +101,8 @@ def cli_main(argv: list[str]) -> int:
         given = parse_seeds(args.seeds) if args.seeds else None
         if args.suites:
             scale = scale.only_suites([n.strip() for n in args.suites.split(",") if n.strip()])
+        if args.suite_seeds:
+            scale = scale.with_suite_seeds(parse_suite_seeds(args.suite_seeds))
         if args.data:
             try:
                 Cache.given(args.data)  # a clear error now, not after the first experiment's other cells
@@ -94,6 +120,7 @@ def cli_main(argv: list[str]) -> int:
             + (f" --cache {args.cache}" if args.cache else "")
             + (f" --data {args.data}" if args.data else "")
             + (f" --suites {args.suites}" if args.suites else "")
+            + "".join(f" --suite-seeds {shlex.quote(x)}" for x in args.suite_seeds)
         )
         try:
             results = run_experiment(EXPERIMENTS[name], scale, seeds, out, cache, not args.no_progress, command)

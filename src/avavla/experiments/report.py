@@ -44,7 +44,9 @@ def section(name: str, res: dict, folder: Path) -> str:
         f"## {name}: {res['title']}",
         "",
         f"Paper: `{res['paper_table']}`. Scale `{res['scale']}` ({res['suite']}, {res['eval_episodes_per_task']} "
-        f"episodes per task and seed, up to {res['eval_max_steps']} steps), seeds {res['seeds']}, "
+        f"episodes per task and seed, up to {res['eval_max_steps']} steps), seeds {res['seeds']}"
+        + "".join(f" ({suite}: {seeds})" for suite, seeds in res.get("suite_seeds", {}).items())
+        + ", "
         f"this run {res['seconds']:.0f} s, {res['cells_computed']} of its {res.get('cells', '?')} cells computed "
         f"(the rest from the cache; the cells took {res.get('cell_seconds', 0):.0f} s to measure, "
         f"training aside).",

@@ -57,6 +57,10 @@ class Context:
         self._data: dict[str, tuple[Path, dict]] = {}
         self._ckpts: dict[tuple, Checkpoint] = {}
 
+    def seeds_of(self, suite: Suite | None = None) -> tuple[int, ...]:
+        """The training seeds of `suite`: its own (`--suite-seeds`), else the run's."""
+        return (suite or self.scale.suite).seeds or self.seeds
+
     @property
     def plots(self) -> Path:
         path = self.folder / "plots"
@@ -84,7 +88,7 @@ class Context:
             if self.scale.data_root and suite is self.scale.suite:
                 self._data[suite.suite] = self.cache.given(self.scale.data_root)
             else:
-                cfg = cfg or self.train_config("full", self.seeds[0], suite)
+                cfg = cfg or self.train_config("full", self.seeds_of(suite)[0], suite)
                 self._data[suite.suite] = self.cache.collected(
                     suite.suite,
                     suite.episodes_per_task,
@@ -196,6 +200,7 @@ def run_experiment(
         "seeds": list(seeds),
         "suite": scale.suite.suite,
         "suites": [s.suite for s in scale.suites],  # `main` reports each
+        "suite_seeds": {s.suite: list(s.seeds) for s in scale.suites if s.seeds},  # where not `seeds`
         "data_root": scale.data_root,  # None: collected into the cache by the scale's settings
         "eval_episodes_per_task": scale.eval_episodes,
         "eval_max_steps": scale.eval_max_steps,

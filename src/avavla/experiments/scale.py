@@ -77,6 +77,9 @@ class Suite:
     suite: str  # tasks to collect, train PPO on and evaluate (a suite, group, task or comma list)
     episodes_per_task: int  # expert demonstrations per task
     sets: dict = field(default_factory=dict)  # training overrides ("bc.steps": 5000) over the scale's preset
+    # training (and evaluation) seeds of this suite where they differ from the run's (`--suite-seeds mt50=0`);
+    # only `main` reads suites after the first, so only those may have them
+    seeds: tuple[int, ...] | None = None
 
 
 @dataclass
@@ -125,6 +128,19 @@ class Scale:
                 + (f" ({unknown} are not among them)" if unknown else "")
             )
         return dataclasses.replace(self, suites=tuple(known[n] for n in names))
+
+    def with_suite_seeds(self, seeds: dict[str, tuple[int, ...]]) -> Scale:
+        """The same scale with some of its later suites trained and evaluated on their own seeds."""
+        later = {s.suite for s in self.suites[1:]}
+        wrong = [n for n in seeds if n not in later]
+        if wrong:
+            first = self.suites[0].suite
+            raise ValueError(
+                f"suite seeds for {wrong}: give them for the scale's later suites {sorted(later)}"
+                + (f"; the benchmark suite {first!r} takes --seeds" if first in wrong else "")
+            )
+        suites = [dataclasses.replace(s, seeds=tuple(seeds[s.suite])) if s.suite in seeds else s for s in self.suites]
+        return dataclasses.replace(self, suites=tuple(suites))
 
     def with_sets(self, **sets) -> Scale:
         """The same scale with extra training overrides on every suite."""

@@ -91,6 +91,12 @@ def main(ctx) -> Result:
         "paper (LIBERO avg)",
     ]
     notes = [f"{r.label}: {RECIPES[r.recipe].about}" for r in rows] + [K_NOTE]
+    notes += [
+        f"{s.suite}: training seeds {', '.join(map(str, s.seeds))} (the other suites': "
+        f"{', '.join(map(str, ctx.seeds))})"
+        for s in ctx.scale.suites
+        if s.seeds and tuple(s.seeds) != tuple(ctx.seeds)
+    ]
     return finish(figures, markdown(head, table), claims, notes, plots, "main")
 
 
@@ -113,8 +119,9 @@ def _per_task_plot(ctx, suite: str, cells: dict[str, list[dict]]) -> str | None:
             fontsize=7,
         )
         ax.set_ylabel("success (%)")  # the count goes in the title: a long axis label is cut off at this height
-        seeds = "seed" if len(ctx.seeds) == 1 else "seeds"
-        ax.set_title(f"{suite}: {ctx.scale.eval_episodes} episodes x {len(ctx.seeds)} {seeds} per bar", fontsize=9)
+        n_seeds = len(next(iter(cells.values())))  # one cell per training seed of this suite
+        seeds = "seed" if n_seeds == 1 else "seeds"
+        ax.set_title(f"{suite}: {ctx.scale.eval_episodes} episodes x {n_seeds} {seeds} per bar", fontsize=9)
         ax.set_ylim(0, 105)
         ax.legend(fontsize=7)
         return fig

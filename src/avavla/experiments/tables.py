@@ -138,7 +138,7 @@ def evaluate_rows(ctx, rows, suite=None, perturbations: tuple = (), n_envs: int 
     """{row key: {"cells": one evaluation cell per seed, "rate": pooled over them}}."""
     out = {}
     for row in rows:
-        cells = [ctx.evaluate(row, seed, suite, perturbations, n_envs) for seed in ctx.seeds]
+        cells = [ctx.evaluate(row, seed, suite, perturbations, n_envs) for seed in ctx.seeds_of(suite)]
         out[row.key] = {"cells": cells, "rate": pooled(cells)}
     return out
 
