@@ -101,28 +101,51 @@ def main(ctx) -> Result:
 
 
 def _per_task_plot(ctx, suite: str, cells: dict[str, list[dict]]) -> str | None:
-    """Success per task, mean over seeds (per-task episode counts are small: see the pooled bars)."""
+    """Success per task, mean over seeds (per-task episode counts are small: see the pooled bars). Up to 16
+    tasks stand side by side; more (MT50) lie one per row, ordered by difficulty group, so the figure stays
+    readable at any suite size."""
+    from avavla.envs.suites import GROUPS, task_group
     from avavla.experiments.plots import _save
 
     def draw(plt):
         tasks = list(next(iter(cells.values()))[0]["per_task"])
-        fig, ax = plt.subplots(figsize=(max(6.0, 0.6 * len(tasks) * len(cells)), 3.6))
-        width = 0.8 / len(cells)
-        for i, (label, cs) in enumerate(cells.items()):
-            ys = [np.mean([c["per_task"][t] for c in cs]) for t in tasks]
-            ax.bar(np.arange(len(tasks)) + i * width, ys, width, label=label)
-        ax.set_xticks(
-            np.arange(len(tasks)) + 0.4 - width / 2,
-            [t.removesuffix("-v3") for t in tasks],
-            rotation=45,
-            ha="right",
-            fontsize=7,
-        )
-        ax.set_ylabel("success (%)")  # the count goes in the title: a long axis label is cut off at this height
         n_seeds = len(next(iter(cells.values())))  # one cell per training seed of this suite
-        seeds = "seed" if n_seeds == 1 else "seeds"
-        ax.set_title(f"{suite}: {ctx.scale.eval_episodes} episodes x {n_seeds} {seeds} per bar", fontsize=9)
-        ax.set_ylim(0, 105)
+        title = f"{suite}: {ctx.scale.eval_episodes} episodes x {n_seeds} {'seed' if n_seeds == 1 else 'seeds'} per bar"
+        width = 0.8 / len(cells)
+        if len(tasks) <= 16:
+            fig, ax = plt.subplots(figsize=(max(6.0, 0.6 * len(tasks) * len(cells)), 3.6))
+            for i, (label, cs) in enumerate(cells.items()):
+                ys = [np.mean([c["per_task"][t] for c in cs]) for t in tasks]
+                ax.bar(np.arange(len(tasks)) + i * width, ys, width, label=label)
+            ax.set_xticks(
+                np.arange(len(tasks)) + 0.4 - width / 2,
+                [t.removesuffix("-v3") for t in tasks],
+                rotation=45,
+                ha="right",
+                fontsize=7,
+            )
+            ax.set_ylabel("success (%)")  # the count goes in the title: a long axis label is cut off at this height
+            ax.set_ylim(0, 105)
+        else:
+            order = list(GROUPS)
+            tasks.sort(key=lambda t: (order.index(task_group(t)), t))
+            fig, ax = plt.subplots(figsize=(7.5, 1.2 + 0.07 * len(tasks) * len(cells)))
+            for i, (label, cs) in enumerate(cells.items()):
+                xs = [np.mean([c["per_task"][t] for c in cs]) for t in tasks]
+                ax.barh(np.arange(len(tasks)) + i * width, xs, width, label=label)
+            ax.set_yticks(
+                np.arange(len(tasks)) + 0.4 - width / 2,
+                [f"{t.removesuffix('-v3')} ({task_group(t).replace('_', ' ')})" for t in tasks],
+                fontsize=6,
+            )
+            ax.invert_yaxis()  # easy first, from the top
+            ax.set_xlabel("success (%)")
+            ax.set_xlim(0, 105)
+            ax.margins(y=0.005)
+            ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(cells), frameon=False)
+            ax.set_title(title, fontsize=9, pad=16)
+            return fig
+        ax.set_title(title, fontsize=9)
         ax.legend(fontsize=7)
         return fig
 
