@@ -67,12 +67,13 @@ def parse_suite_seeds(items: list[str]) -> dict[str, tuple[int, ...]]:
     out = {}
     for item in items:
         name, sep, seeds = item.partition("=")
-        if not sep or not name.strip():
+        name = name.strip()
+        if not sep or not name:
             raise ValueError(f"--suite-seeds {item!r}: expected SUITE=SEEDS like mt50=0 or mt50=0,1")
-        if name.strip() in out:
-            raise ValueError(f"--suite-seeds: {name.strip()!r} is given twice")
+        if name in out:
+            raise ValueError(f"--suite-seeds: {name!r} is given twice")
         try:
-            out[name.strip()] = parse_seeds(seeds)
+            out[name] = parse_seeds(seeds)
         except ValueError as exc:
             raise ValueError(f"--suite-seeds {item!r}: {exc}") from None
     return out

@@ -95,7 +95,7 @@ def main(ctx) -> Result:
         f"{s.suite}: training seeds {', '.join(map(str, s.seeds))} (the other suites': "
         f"{', '.join(map(str, ctx.seeds))})"
         for s in ctx.scale.suites
-        if s.seeds and tuple(s.seeds) != tuple(ctx.seeds)
+        if s.seeds not in (None, ctx.seeds)
     ]
     return finish(figures, markdown(head, table), claims, notes, plots, "main")
 
@@ -142,11 +142,10 @@ def _per_task_plot(ctx, suite: str, cells: dict[str, list[dict]]) -> str | None:
             ax.set_xlabel("success (%)")
             ax.set_xlim(0, 105)
             ax.margins(y=0.005)
-            ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=len(cells), frameon=False)
-            ax.set_title(title, fontsize=9, pad=16)
-            return fig
-        ax.set_title(title, fontsize=9)
-        ax.legend(fontsize=7)
+        # one task per row: the legend sits between the title and the first row, clear of the bars
+        legend = {} if len(tasks) <= 16 else {"loc": "lower center", "bbox_to_anchor": (0.5, 1.0), "ncol": len(cells)}
+        ax.legend(fontsize=7, frameon=not legend, **legend)
+        ax.set_title(title, fontsize=9, pad=16 if legend else 6)
         return fig
 
     return _save(ctx, f"per_task_{suite}", draw)
