@@ -112,7 +112,8 @@ def _per_task_plot(ctx, suite: str, cells: dict[str, list[dict]]) -> str | None:
         n_seeds = len(next(iter(cells.values())))  # one cell per training seed of this suite
         title = f"{suite}: {ctx.scale.eval_episodes} episodes x {n_seeds} {'seed' if n_seeds == 1 else 'seeds'} per bar"
         width = 0.8 / len(cells)
-        if len(tasks) <= 16:
+        one_per_row = len(tasks) > 16
+        if not one_per_row:
             fig, ax = plt.subplots(figsize=(max(6.0, 0.6 * len(tasks) * len(cells)), 3.6))
             for i, (label, cs) in enumerate(cells.items()):
                 ys = [np.mean([c["per_task"][t] for c in cs]) for t in tasks]
@@ -143,7 +144,7 @@ def _per_task_plot(ctx, suite: str, cells: dict[str, list[dict]]) -> str | None:
             ax.set_xlim(0, 105)
             ax.margins(y=0.005)
         # one task per row: the legend sits between the title and the first row, clear of the bars
-        legend = {} if len(tasks) <= 16 else {"loc": "lower center", "bbox_to_anchor": (0.5, 1.0), "ncol": len(cells)}
+        legend = {"loc": "lower center", "bbox_to_anchor": (0.5, 1.0), "ncol": len(cells)} if one_per_row else {}
         ax.legend(fontsize=7, frameon=not legend, **legend)
         ax.set_title(title, fontsize=9, pad=16 if legend else 6)
         return fig
