@@ -225,3 +225,16 @@ def test_rows_joined_into_seeds_differently_are_refused(tmp_path, capsys):
     assert "repeats episodes" in capsys.readouterr().err
     assert cli_main(["bc=+", f"rl={c}"]) == 2  # a seed without folders
     assert "expected LABEL=DIR" in capsys.readouterr().err
+
+
+def test_won_and_lost_episodes_count_the_discordant_pairs(tmp_path, capsys):
+    # same rate (50%), but b turns 3 of a's failures into successes and 3 of a's successes into failures
+    a = write_eval(tmp_path / "a", {"reach-v3": [1, 1, 1, 1, 1, 0, 0, 0, 0, 0]})
+    b = write_eval(tmp_path / "b", {"reach-v3": [0, 0, 0, 1, 1, 1, 1, 1, 0, 0]})
+    assert cli_main([f"warmup={a}", f"rl={b}", f"same={a}"]) == 0
+    out = capsys.readouterr().out
+    assert "episodes won / lost vs warmup" in out
+    cells = [[c.strip() for c in line.strip("|").split("|")] for line in out.splitlines() if line.startswith("| ")]
+    rows = {row[0]: row for row in cells}
+    assert rows["rl"][4].startswith("+0.0") and rows["rl"][6] == "3 / 3"
+    assert rows["same"][6] == "0 / 0" and rows["warmup"][6] == "-"

@@ -8,6 +8,10 @@ Every row after the first is compared with the first on the same episodes: folde
 paired with folder i of the baseline, episode by episode (same task, same episode seed), and the
 difference gets a paired bootstrap interval over those episode pairs (it holds the training seeds
 fixed), and with two or more seeds a t-interval over the seeds' paired differences (it does not).
+The pairs it rests on are counted too: episodes the row wins (succeeds where the baseline fails) and
+loses. Pairing narrows the interval only when the two policies mostly agree; when wins + losses come
+near what independent outcomes would give, the episode is not what decides success, and the paired
+interval is as wide as an unpaired one.
 Rows whose episodes or seeds do not match the baseline's are refused rather than compared unpaired.
 When evaluations report reasoning (AVA-VLA, CoT), two columns follow: reasoning per control step
 (iterations or tokens, averaged over the row's control steps) and the policy's p50 milliseconds per
@@ -239,7 +243,7 @@ def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = F
     names = list(cols) + (["mean of groups"] if by == "group" else [])
     base = rows[0][0]
     head = ["policy", "episodes", "success (95% Wilson)", "over seeds (95% t)", f"vs {base} (paired 95%)"]
-    head.append(f"vs {base} over seeds (95% t)")
+    head += [f"vs {base} over seeds (95% t)", f"episodes won / lost vs {base}"]
     reasons = any(r.reasoning for _, runs in rows for r in runs)
     if reasons:
         head += ["reasoning / step", "ms / call (p50, in the eval loop)"]
@@ -252,11 +256,12 @@ def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = F
         per_seed = seed_rates(runs)
         ti = t_interval(per_seed)
         seeds = f"{np.mean(per_seed):.1f} ({ti[0]:.1f} to {ti[1]:.1f})" if ti else "-"
-        diff = diff_seeds = "-"
+        diff = diff_seeds = won_lost = "-"
         if i:
             a, b = paired_arrays(rows[0][1], runs)
             d, dlo, dhi = paired_diff(a, b)
             diff = f"{d:+.1f} ({dlo:+.1f} to {dhi:+.1f})"
+            won_lost = f"{int(np.sum(b > a))} / {int(np.sum(b < a))}"
             per_seed_diff = seed_diffs(rows[0][1], runs, b - a)
             td = t_interval(per_seed_diff, -100.0, 100.0)
             diff_seeds = f"{np.mean(per_seed_diff):+.1f} ({td[0]:+.1f} to {td[1]:+.1f})" if td else "-"
@@ -271,7 +276,7 @@ def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = F
             extra += length_cells(rows[0][1], runs, first=not i)
         lines.append(
             f"| {label} | {len(ok)} | {100 * np.mean(ok):.1f} ({lo:.1f}-{hi:.1f}) | {seeds} | {diff} | {diff_seeds} | "
-            + " | ".join(extra + per_task)
+            + " | ".join([won_lost] + extra + per_task)
             + " |"
         )
     return "\n".join(lines)
