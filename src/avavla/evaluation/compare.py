@@ -261,8 +261,9 @@ def table(rows: list[tuple[str, list[Run]]], by: str = "task", lengths: bool = F
             a, b = paired_arrays(rows[0][1], runs)
             d, dlo, dhi = paired_diff(a, b)
             diff = f"{d:+.1f} ({dlo:+.1f} to {dhi:+.1f})"
-            won_lost = f"{int(np.sum(b > a))} / {int(np.sum(b < a))}"
-            per_seed_diff = seed_diffs(rows[0][1], runs, b - a)
+            delta = b - a  # per episode pair: +1 won, -1 lost, 0 agree
+            won_lost = f"{int(np.sum(delta > 0))} / {int(np.sum(delta < 0))}"
+            per_seed_diff = seed_diffs(rows[0][1], runs, delta)
             td = t_interval(per_seed_diff, -100.0, 100.0)
             diff_seeds = f"{np.mean(per_seed_diff):+.1f} ({td[0]:+.1f} to {td[1]:+.1f})" if td else "-"
         rates = [rate_of(runs, tasks) for tasks in cols.values()]
