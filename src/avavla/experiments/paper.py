@@ -183,6 +183,19 @@ PAPER: dict[str, dict] = {
 }
 
 
+# Published Meta-World MT50 results under LeRobot's protocol (corner2 camera, 10 episodes per task, success at
+# any step): the unweighted mean over the easy / medium / hard / very hard groups, the anchors issue 8 names. They are
+# not the paper's numbers (it has no Meta-World table), so they stand as their own rows of `main`'s MT50 table.
+PUBLISHED_MT50: tuple[tuple[str, float], ...] = (
+    ("Diffusion Policy", 10.5),
+    ("TinyVLA", 31.6),
+    ("pi0", 50.5),
+    ("SmolVLA 2.25B", 68.2),
+    ("Evo-1", 80.6),
+    ("pi0 + PPO (RLinf)", 85.8),
+)
+
+
 def paper(experiment: str, row: str, metric: str) -> Value | None:
     return PAPER.get(experiment, {}).get(row, {}).get(metric)
 

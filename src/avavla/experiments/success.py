@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from avavla.experiments.measure import frame_latency_cell
-from avavla.experiments.paper import vs
+from avavla.experiments.paper import PUBLISHED_MT50, vs
 from avavla.experiments.plots import success_bars
 from avavla.experiments.runner import Result
 from avavla.experiments.tables import (
@@ -30,8 +30,27 @@ K_NOTE = (
 )
 
 
-def _groups(rate: dict) -> str:
-    return ", ".join(f"{g} {v:.0f}" for g, v in rate["per_group"].items())
+def group_mean(per_group: dict[str, float]) -> float | None:
+    """The unweighted mean over difficulty groups (the figure published MT50 tables report); None for one group."""
+    return float(np.mean(list(per_group.values()))) if len(per_group) > 1 else None
+
+
+def groups_text(per_group: dict[str, float]) -> str:
+    """ "easy 94, medium 66, hard 62, very hard 70; mean of groups 73.1": groups in difficulty order."""
+    from avavla.envs.suites import GROUPS
+
+    order = list(GROUPS)
+    ranked = sorted(per_group.items(), key=lambda gv: order.index(gv[0]) if gv[0] in order else len(order))
+    text = ", ".join(f"{g.replace('_', ' ')} {v:.0f}" for g, v in ranked)
+    mean = group_mean(per_group)
+    return text if mean is None else f"{text}; mean of groups {mean:.1f}"
+
+
+def published_rows(suite: str) -> list[list[str]]:
+    """Rows of the published MT50 results beside ours (only the mean of groups; other cells empty)."""
+    if suite != "mt50":
+        return []
+    return [[suite, f"published: {name}", "", "", f"mean of groups {v:.1f}", "", ""] for name, v in PUBLISHED_MT50]
 
 
 def main(ctx) -> Result:
@@ -43,18 +62,23 @@ def main(ctx) -> Result:
         diffs = {r.key: paired(ctx, evals["bc"]["cells"], evals[r.key]["cells"]) for r in rows[1:]}
         for r in rows:
             rate = evals[r.key]["rate"]
-            figures[f"{suite.suite}/{r.key}"] = {**rate, "vs_bc": diffs.get(r.key)}
+            figures[f"{suite.suite}/{r.key}"] = {
+                **rate,
+                "group_mean": group_mean(rate["per_group"]),
+                "vs_bc": diffs.get(r.key),
+            }
             table.append(
                 [
                     suite.suite,
                     r.label,
                     fmt(rate["mean_reasoning_steps"]),
                     fmt_rate(rate),
-                    _groups(rate),
+                    groups_text(rate["per_group"]),
                     fmt_diff(diffs.get(r.key)),
                     paper_col("main", r.key),
                 ]
             )
+        table += published_rows(suite.suite)
         claims.append(
             claim(
                 f"full AVA-VLA above BC without latent reasoning ({suite.suite})",
@@ -97,6 +121,13 @@ def main(ctx) -> Result:
         for s in ctx.scale.suites
         if s.seeds not in (None, ctx.seeds)
     ]
+    if any(published_rows(s.suite) for s in ctx.scale.suites):
+        notes.append(
+            "published rows: Meta-World MT50 under LeRobot's protocol (corner2 only, 10 episodes per task, success "
+            "at any step), pretrained VLMs trained on lerobot/metaworld_mt50; ours train from scratch on our own DART "
+            "demonstrations with the recipe's cameras: the same tasks, success rule and episode count, not the same "
+            "data. Compare the mean of groups"
+        )
     return finish(figures, markdown(head, table), claims, notes, plots, "main")
 
 
