@@ -277,6 +277,41 @@ def test_task_sampling_draws_every_task_equally_often(dataset, tmp_path):
     assert abs(by_frame[top] / sum(by_frame.values()) - frame_share[top] / len(tasks)) < 0.05
 
 
+def test_task_weights_multiply_a_named_tasks_share(dataset):
+    import numpy as np
+
+    from avavla.training.supervised import frame_weights
+
+    ds = _unbalanced(dataset)
+    task = np.asarray(ds.arrays["task_index"])
+    names = dict(zip(ds.meta.episodes["task_name"], ds.meta.episodes["tasks"]))
+    name, instruction = next(iter(names.items()))
+    index = ds.tasks.index(str(np.atleast_1d(instruction)[0]))
+    n_tasks = len(set(task.tolist()))
+
+    def share(weights):
+        return weights[task == index].sum()
+
+    by_name = frame_weights(ds, "tasks", {name: 3.0})  # 3 of n_tasks + 2 shares
+    assert abs(share(by_name) - 3.0 / (n_tasks + 2)) < 1e-9 and abs(by_name.sum() - 1.0) < 1e-9
+    by_instruction = frame_weights(ds, "tasks", {ds.tasks[index]: 3.0})
+    assert np.allclose(by_name, by_instruction)
+    uniform = frame_weights(ds, "frames", {name: 2.0})  # frames: the task's frames count double
+    frames = (task == index).sum()
+    assert abs(share(uniform) - 2 * frames / (len(task) + frames)) < 1e-9
+    with pytest.raises(ValueError, match="data.task_weights names 'no-such-task-v3'.*its tasks"):
+        frame_weights(ds, "tasks", {"no-such-task-v3": 2.0})
+
+
+def test_task_weights_must_be_positive_factors():
+    from avavla.training.config import DataConfig
+
+    assert DataConfig(task_weights={"reach-v3": 2.0}).task_weights == {"reach-v3": 2.0}
+    for bad in (0.0, -1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="data.task_weights=.*expected a factor > 0"):
+            DataConfig(task_weights={"reach-v3": bad})
+
+
 def test_task_sampling_resumes_and_shards_disjointly(dataset, tmp_path):
     import numpy as np
 

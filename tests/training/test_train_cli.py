@@ -39,7 +39,7 @@ def _help(capsys, monkeypatch, *argv) -> dict[str, str]:
         if line.startswith("--") and indent < 4:
             flag, _, text = line.partition("  ")
             entries[flag] = text.strip()
-        elif entries and indent > 8 and line:
+        elif entries and indent > 4 and line:  # wrapped help text: beside its flag or on the lines below it
             entries[flag] = f"{entries[flag]} {line}".strip()
     return entries
 

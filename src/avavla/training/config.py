@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
@@ -36,6 +37,9 @@ class DataConfig:
     # "frames": every training frame equally likely (tasks with long demos dominate); "tasks": every
     # task equally likely, frames uniform within it (short-demo tasks such as reach drawn more often)
     sampling: str = "frames"
+    # a task's share of the batches times this factor (the others keep 1), keyed by env task name or
+    # instruction, e.g. {"reach-v3": 2.0}: more updates for the tasks that stay hard, without more data
+    task_weights: dict[str, float] = field(default_factory=dict)
     # datasets made elsewhere (lerobot/libero_*, lerobot/metaworld_mt50; docs/lerobot_datasets.md): the
     # dataset's key -> the key the policy reads, as LeRobot's --rename_map, e.g.
     # {"observation.image": "observation.images.corner2"}
@@ -48,6 +52,9 @@ class DataConfig:
     def __post_init__(self):
         if self.sampling not in SAMPLING:
             raise ValueError(f"data.sampling={self.sampling!r}; expected one of {list(SAMPLING)}")
+        bad = {k: v for k, v in self.task_weights.items() if not (isinstance(v, (int, float)) and 0 < v < math.inf)}
+        if bad:
+            raise ValueError(f"data.task_weights={bad}: expected a factor > 0 (finite) per task")
         if not self.action_noise >= 0.0:
             raise ValueError(f"data.action_noise={self.action_noise}; expected a std >= 0 (0: clean demonstrations)")
 

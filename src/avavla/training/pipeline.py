@@ -93,7 +93,13 @@ def ppo_augment(cfg: TrainConfig, seed: int):
 def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, data) -> dict:
     if stage in ("bc", "warmup"):
         return run_supervised(
-            policy, getattr(cfg, stage), run, *data(), num_workers=cfg.data.num_workers, sampling=cfg.data.sampling
+            policy,
+            getattr(cfg, stage),
+            run,
+            *data(),
+            num_workers=cfg.data.num_workers,
+            sampling=cfg.data.sampling,
+            task_weights=cfg.data.task_weights,
         )
     if stage == "ppo":
         from avavla.envs import resolve_suite
@@ -102,7 +108,8 @@ def _run_stage(stage: str, policy: AVAPolicy, cfg: TrainConfig, run: StageRun, d
         demos = None
         if cfg.ppo.bc_coef > 0:
             train_ds = data()[0]
-            demos = batches(train_ds, cfg.bc.batch_size, run, weights=frame_weights(train_ds, cfg.data.sampling))
+            weights = frame_weights(train_ds, cfg.data.sampling, cfg.data.task_weights)
+            demos = batches(train_ds, cfg.bc.batch_size, run, weights=weights)
         augment = ppo_augment(cfg, run.rank_seed)
         return run_ppo(policy, cfg.ppo, run, resolve_suite(cfg.suite), demos=demos, augment=augment)
     from avavla.training.calibrate import run_calibrate

@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import math
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 
 import numpy as np
 import torch
@@ -30,16 +30,41 @@ TRAINABLE = {
 }
 
 
-def frame_weights(ds: Dataset, sampling: str) -> np.ndarray | None:
+def frame_weights(ds: Dataset, sampling: str, task_weights: Mapping[str, float] | None = None) -> np.ndarray | None:
     """Per-frame probabilities for `data.sampling`: None ("frames", uniform over frames) or, for "tasks",
-    1 / (number of frames of the frame's task), normalised: every task is drawn equally often."""
-    if sampling == "frames":
-        return None
-    if sampling != "tasks":
+    1 / (number of frames of the frame's task), normalised: every task is drawn equally often.
+    `task_weights` (data.task_weights) multiplies the share of each task it names (by its env task name,
+    e.g. "reach-v3", or its instruction); the others keep factor 1."""
+    if sampling not in SAMPLING:
         raise ValueError(f"data.sampling={sampling!r}; expected one of {list(SAMPLING)}")
+    if sampling == "frames" and not task_weights:
+        return None
     task = np.asarray(ds.arrays["task_index"], dtype=np.int64)  # DemoDataset: one entry per frame
-    weights = 1.0 / np.bincount(task)[task]
+    weights = np.ones(len(task)) if sampling == "frames" else 1.0 / np.bincount(task)[task]
+    if task_weights:
+        weights = weights * task_factors(ds, task_weights)[task]
     return weights / weights.sum()
+
+
+def task_factors(ds: Dataset, task_weights: Mapping[str, float]) -> np.ndarray:
+    """data.task_weights -> a factor per task_index. A key matches a task's instruction or the env task name
+    its episodes recorded (meta/episodes `task_name`, written by `avavla collect`); a key that matches no task
+    of the dataset is refused, with the names it has."""
+    names = [{instruction} for instruction in ds.tasks]
+    eps = ds.meta.episodes
+    if "task_name" in eps and "tasks" in eps:
+        for instructions, name in zip(eps["tasks"], eps["task_name"]):
+            for instruction in np.atleast_1d(instructions):
+                if str(instruction) in ds.tasks:
+                    names[ds.tasks.index(str(instruction))].add(str(name))
+    factors = np.ones(len(ds.tasks))
+    for key, factor in task_weights.items():
+        hits = [i for i, known in enumerate(names) if key in known]
+        if not hits:
+            known = sorted(n for ns in names for n in ns)
+            raise ValueError(f"data.task_weights names {key!r}, which is no task of this dataset; its tasks: {known}")
+        factors[hits] = factor
+    return factors
 
 
 class WeightedEpochSampler(Sampler[int]):
@@ -138,9 +163,10 @@ def run_supervised(
     val_ds: Dataset | None = None,
     num_workers: int = 0,
     sampling: str = "frames",
+    task_weights: Mapping[str, float] | None = None,
 ) -> dict:
     """Train `policy` in place for cfg.steps (resuming a killed run of this stage); returns last metrics.
-    `sampling` is data.sampling ("frames" or "tasks", frame_weights)."""
+    `sampling` is data.sampling ("frames" or "tasks") and `task_weights` data.task_weights (frame_weights)."""
     if "latent" in policy.config.history:
         raise ValueError(
             f"model.history={policy.config.history} includes 'latent', but demonstrations carry no "
@@ -158,7 +184,7 @@ def run_supervised(
     ema = EMA(params, cfg.ema_decay)
     objects = {"optimizer": optimizer, "scheduler": scheduler, "ema": ema}
     start = run.resume(objects) if resuming else 0
-    weights = frame_weights(train_ds, sampling)
+    weights = frame_weights(train_ds, sampling, task_weights)
     data = batches(train_ds, cfg.batch_size, run, start_step=start, num_workers=num_workers, weights=weights)
     logs: dict = {}
     with run.progress(cfg.steps, initial=start) as bar:
