@@ -36,7 +36,7 @@ def group_mean(per_group: dict[str, float]) -> float | None:
 
 
 def groups_text(per_group: dict[str, float]) -> str:
-    """ "easy 94, medium 66, hard 62, very hard 70; mean of groups 73.1": groups in difficulty order."""
+    """Groups in difficulty order, then their mean: "easy 94, medium 66, hard 62, very hard 70; mean of groups 73.1"."""
     from avavla.envs.suites import GROUPS
 
     order = list(GROUPS)
